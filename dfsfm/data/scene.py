@@ -1,7 +1,7 @@
 """Scene-folder layout (the official code's custom-data layout, used for evaluation data).
 
 ```
-<scene>/images/<name>           the images (any of IMAGE_SUFFIXES)
+<scene>/images/<name>           the images (any of `dfsfm.data.images.IMAGE_EXTENSIONS`)
 <scene>/intrins/<stem>.txt      optional, 3x3 K (pixel centre of the top-left pixel at (0, 0))
 <scene>/poses/<stem>.txt        optional, 4x4 cam_from_world (world-to-camera)
 <scene>/depths/<stem>.h5        optional, written by the synthetic generator: dataset "depth",
@@ -16,24 +16,17 @@ must have an image: a mismatch is an error naming the file.
 from __future__ import annotations
 
 import os
-import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ..geometry import Camera, Pose
-
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
+from .images import IMAGE_EXTENSIONS, list_images, natural_sort_key
 
 
 class SceneFormatError(ValueError):
     """A scene folder that does not follow the layout; the message names the file."""
-
-
-def natural_key(name: str):
-    """Sort key that orders `img2` before `img10`."""
-    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", str(name))]
 
 
 @dataclass
@@ -93,7 +86,7 @@ def _read_matrix(path: Path, shape: tuple[int, int]) -> np.ndarray:
 
 def _check_pairing(folder: Path, stems: list[str], kind: str) -> dict[str, Path]:
     files = {p.stem: p for p in folder.iterdir() if p.suffix == ".txt"}
-    orphans = sorted(set(files) - set(stems), key=natural_key)
+    orphans = sorted(set(files) - set(stems), key=natural_sort_key)
     if orphans:
         raise SceneFormatError(f"{files[orphans[0]]}: {kind} file without an image "
                                f"(no images/{orphans[0]}.*){' and %d more' % (len(orphans) - 1) if len(orphans) > 1 else ''}")
@@ -105,21 +98,15 @@ def _check_pairing(folder: Path, stems: list[str], kind: str) -> dict[str, Path]
     return files
 
 
-def list_image_files(folder: Path) -> list[Path]:
-    """Image files of a folder, natural-sorted by name."""
-    return sorted((p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES),
-                  key=lambda p: natural_key(p.name))
-
-
 def read_scene(root: str | Path) -> Scene:
     """Read a scene folder; images are listed, not loaded."""
     root = Path(root)
     images_dir = root / "images"
     if not images_dir.is_dir():
         raise SceneFormatError(f"{root}: not a scene folder (no images/ inside)")
-    paths = list_image_files(images_dir)
+    paths = list_images(images_dir)
     if not paths:
-        raise SceneFormatError(f"{images_dir}: no image files ({', '.join(IMAGE_SUFFIXES)})")
+        raise SceneFormatError(f"{images_dir}: no image files ({', '.join(sorted(IMAGE_EXTENSIONS))})")
     stems = [p.stem for p in paths]
     dup = {s for s in stems if stems.count(s) > 1}
     if dup:

@@ -1,0 +1,160 @@
+"""Pair selection: counts, ordering, natural sort, retrieval of a near-duplicate, configs."""
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from hydra.utils import instantiate
+from omegaconf import OmegaConf
+from PIL import Image
+from skimage import data
+
+from dfsfm.sfm.pairs import (ExhaustivePairs, GlobalDescriptor, RetrievalPairs, SequentialPairs,
+                             exhaustive_pairs, folder_loader, global_descriptors, pairs_from_similarity,
+                             retrieval_pairs, sequential_pairs)
+
+CONF = Path(__file__).resolve().parents[1] / "conf" / "pairs"
+
+
+def assert_canonical(pairs, names):
+    """i < j in input order, sorted by (i, j), unique."""
+    index = {n: i for i, n in enumerate(names)}
+    ij = [(index[a], index[b]) for a, b in pairs]
+    assert all(i < j for i, j in ij)
+    assert ij == sorted(set(ij))
+
+
+@pytest.mark.parametrize("n", [0, 1, 2, 7])
+def test_exhaustive_counts(n):
+    names = [f"im{i}.jpg" for i in range(n)][::-1]
+    pairs = exhaustive_pairs(names)
+    assert len(pairs) == n * (n - 1) // 2
+    assert_canonical(pairs, names)
+    assert ExhaustivePairs()(names, None) == pairs
+
+
+def test_duplicate_names_rejected():
+    with pytest.raises(ValueError, match="unique"):
+        exhaustive_pairs(["a", "b", "a"])
+
+
+@pytest.mark.parametrize("n,window", [(10, 1), (10, 3), (5, 4), (5, 10)])
+def test_sequential_counts(n, window):
+    names = [f"frame{i}.png" for i in range(n)]
+    pairs = sequential_pairs(names, window)
+    w = min(window, n - 1)
+    assert len(pairs) == sum(min(w, n - 1 - r) for r in range(n))
+    assert_canonical(pairs, names)
+    assert all(int(b[5:-4]) - int(a[5:-4]) <= window for a, b in pairs)
+    if window >= n - 1:
+        assert pairs == exhaustive_pairs(names)
+
+
+def test_sequential_loop_closure():
+    names = [f"{i}.jpg" for i in range(10)]
+    pairs = sequential_pairs(names, 3, loop_closure=True)
+    assert len(pairs) == 10 * 3
+    assert ("0.jpg", "9.jpg") in pairs and ("1.jpg", "8.jpg") in pairs and ("0.jpg", "6.jpg") not in pairs
+    assert_canonical(pairs, names)
+    assert sequential_pairs(names[:3], 5, loop_closure=True) == exhaustive_pairs(names[:3])
+
+
+def test_sequential_uses_natural_order_not_input_order():
+    names = ["img10.jpg", "img2.jpg", "img1.jpg", "IMG3.jpg", "img11.jpg"]
+    pairs = sequential_pairs(names, 1)
+    # neighbours in natural order: 1-2, 2-3, 3-10, 10-11; tuples follow the input order
+    assert set(pairs) == {("img2.jpg", "img1.jpg"), ("img2.jpg", "IMG3.jpg"), ("img10.jpg", "IMG3.jpg"),
+                          ("img10.jpg", "img11.jpg")}
+    assert_canonical(pairs, names)
+    assert SequentialPairs(window=1)(names, None) == pairs
+    with pytest.raises(ValueError):
+        SequentialPairs(window=0)
+
+
+def test_pairs_from_similarity_top_k_union_and_ties():
+    names = ["a", "b", "c", "d"]
+    sim = np.array([[9, 5, 1, 0],
+                    [5, 9, 4, 1],
+                    [1, 4, 9, 2],
+                    [0, 1, 2, 9]], float)
+    assert pairs_from_similarity(sim, names, 1) == [("a", "b"), ("b", "c"), ("c", "d")]
+    assert pairs_from_similarity(sim, names, 10) == exhaustive_pairs(names)  # min(top_k, n - 1)
+    ties = np.ones((4, 4))
+    # ties go to the lowest index: a->b, b->a, c->a, d->a
+    assert pairs_from_similarity(ties, names, 1) == [("a", "b"), ("a", "c"), ("a", "d")]
+    assert pairs_from_similarity(np.ones((1, 1)), ["a"], 3) == []
+    with pytest.raises(ValueError):
+        pairs_from_similarity(sim, names[:3], 1)
+
+
+def scene_images():
+    """Six unrelated textured images and a near-duplicate (small homography + gain) of the first."""
+    sources = [data.astronaut(), data.coffee(), data.chelsea(), data.rocket(), data.camera(), data.brick()]
+    images = []
+    for im in sources:
+        if im.ndim == 2:
+            im = np.repeat(im[..., None], 3, axis=2)
+        images.append(cv2.resize(im, (320, 240), interpolation=cv2.INTER_AREA))
+    H = np.array([[0.97, 0.03, 6.0], [-0.03, 0.97, 5.0], [0.0, 0.0, 1.0]])
+    dup = cv2.warpPerspective(images[0], H, (320, 240), borderMode=cv2.BORDER_REFLECT)
+    images.append(np.clip(dup.astype(np.float32) * 0.9 + 10, 0, 255).astype(np.uint8))
+    return images
+
+
+@pytest.fixture(scope="module")
+def describe():
+    return GlobalDescriptor(resize_max=320)
+
+
+def test_retrieval_ranks_near_duplicate_first(describe):
+    images = scene_images()
+    desc = global_descriptors(images, describe)
+    assert desc.shape == (7, 64) and desc.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-5)
+    sim = desc @ desc.T
+    np.fill_diagonal(sim, -np.inf)
+    assert np.unravel_index(np.argmax(sim), sim.shape) in {(0, 6), (6, 0)}
+    pairs = retrieval_pairs(images, top_k=1, describe=describe)
+    assert ("0", "6") in pairs and len(pairs) <= 7
+    assert_canonical(pairs, [str(i) for i in range(7)])
+    assert len(retrieval_pairs(images, top_k=50, describe=describe)) == 21  # min(top_k, n - 1)
+
+
+def test_retrieval_from_files_and_selector(tmp_path, describe):
+    images = scene_images()
+    names = [f"view{i}.png" for i in range(len(images))]
+    for name, im in zip(names, images):
+        Image.fromarray(im).save(tmp_path / name)
+    paths = [tmp_path / n for n in names]
+    by_path = retrieval_pairs(paths, top_k=2, describe=describe)
+    assert (str(paths[0]), str(paths[6])) in by_path
+    selector = RetrievalPairs(top_k=2, resize_max=320)
+    by_name = selector(names, folder_loader(tmp_path))
+    assert by_name == [(Path(a).name, Path(b).name) for a, b in by_path]
+    assert selector(names[:1], folder_loader(tmp_path)) == []
+    with pytest.raises(ValueError, match="image_loader"):
+        selector(names, None)
+
+
+@pytest.mark.parametrize("pooling", ["mean", "gem"])
+def test_descriptor_prefers_the_near_duplicate(pooling):
+    g = GlobalDescriptor(resize_max=320, pooling=pooling)
+    images = scene_images()
+    same = g(images[0]) @ g(images[6])
+    others = max(g(images[0]) @ g(im) for im in images[1:6])
+    assert same > others
+
+
+def test_pair_configs_instantiate():
+    names = [f"{i:03d}.jpg" for i in range(6)]
+    expected = {"exhaustive": 15, "sequential": sum(min(5, 5 - r) for r in range(6))}
+    for config in ("exhaustive", "sequential", "retrieval"):
+        selector = instantiate(OmegaConf.load(CONF / f"{config}.yaml"))
+        if config in expected:
+            assert len(selector(names, None)) == expected[config]
+        else:
+            assert isinstance(selector, RetrievalPairs) and selector.top_k == 10
+            images = dict(zip(names, scene_images()))
+            pairs = selector(names, images.__getitem__)
+            assert len(pairs) == 15  # top_k = 10 >= n - 1: every pair
