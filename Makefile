@@ -23,7 +23,7 @@ $(STAMP): requirements.txt requirements-dev.txt pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m dfsfm.demo out=$(DEMO_OUT)
+	$(PY) sfm.py output=$(DEMO_OUT)
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -54,6 +54,7 @@ PHOTO_TEXTURES = ("astronaut.png", "coffee.png", "chelsea.png", "rocket.jpg", "b
                   "gravel.png", "grass.png", "motorcycle_left.png", "hubble_deep_field.jpg",
                   "retina.jpg", "coins.png", "camera.png", "moon.png", "color.png", "ihc.png")
 MANIFEST = "scene.json"
+GENERATOR_VERSION = 2  # bump when the same configuration renders differently
 
 
 @dataclass
@@ -342,18 +343,33 @@ class SceneModel:
     poses: list = field(default_factory=list)
 
 
-def _textures(cfg: SyntheticConfig, rng, count: int) -> list[Texture]:
+def _textures(cfg: SyntheticConfig, rng, count: int, background_extent: float) -> list[Texture]:
+    """`count` object textures, then 6 background ones (ground, 4 walls, ceiling).
+
+    Object textures repeat (mirrored) every few metres, but objects are smaller than one period.
+    Background surfaces are large: each gets one unique 2048^2 texture stretched over the whole
+    surface (a photo or pattern with fractal detail on top), so nothing repeats across the scene —
+    repeated texture would make false matches that agree with a wrong geometry.
+    """
     out = []
     photos = list(PHOTO_TEXTURES)
     rng.shuffle(photos)
-    for i in range(count):
+    for i in range(count + 6):
+        background = i >= count
         if cfg.texture == "texture_poor":
             img = _poor(rng)
         elif cfg.texture_source == "photo" or (cfg.texture_source == "mixed" and i % 2 == 0):
             img = _load_photo(photos[i % len(photos)])
         else:
             img = _procedural(rng)
-        out.append(Texture(img, cfg.texel_density))
+        if background and cfg.texture == "textured":
+            size = 2048
+            img = cv2.resize(img, (size, size), interpolation=cv2.INTER_CUBIC)
+            detail = _fbm(rng, size, octaves=5, base=32)
+            img = np.clip(img * (0.55 + 0.45 * detail[..., None]), 0, 1).astype(np.float32)
+            out.append(Texture(img, size / (2 * background_extent)))
+        else:
+            out.append(Texture(img, cfg.texel_density))
     return out
 
 
@@ -381,9 +397,8 @@ def build_scene(cfg: SyntheticConfig) -> SceneModel:
         region = lambda g: (g.choice([-1, 1]) * g.uniform(1.0, 2.2), g.uniform(0.5, length + 4))  # noqa: E731
         extent = length + 10
     footprints = _place_objects(cfg, rng, region)
-    n_tex = len(footprints) + 6
     # textures from their own stream: a seed gives the same geometry in both texture variants
-    textures = _textures(cfg, np.random.default_rng([cfg.seed, 3]), n_tex)
+    textures = _textures(cfg, np.random.default_rng([cfg.seed, 3]), len(footprints), extent)
     prims: list = []
     for k, (x, y, r) in enumerate(footprints):
         kind = rng.choice(["box", "sphere", "panel"], p=[0.45, 0.35, 0.2])
@@ -701,6 +716,7 @@ def _config_dict(cfg: SyntheticConfig) -> dict:
     d = asdict(cfg)
     for k in ("out", "overwrite"):
         d.pop(k)
+    d["generator_version"] = GENERATOR_VERSION
     return d
 
 

@@ -171,3 +171,156 @@ def read_reconstruction(path: str | Path) -> pycolmap.Reconstruction:
 
 def read_model(path: str | Path) -> Model:
     return reconstruction_to_model(read_reconstruction(path))
+
+
+# ---- database, verification, mapping -------------------------------------------------------------
+def reconstruction_stats(rec: pycolmap.Reconstruction) -> dict:
+    """Counts of a reconstruction, as reported in summary.json."""
+    return {"registered_images": int(rec.num_reg_images()), "points": int(rec.num_points3D()),
+            "observations": int(rec.compute_num_observations()),
+            "mean_track_length": float(rec.compute_mean_track_length()) if rec.num_points3D() else 0.0,
+            "mean_reprojection_error": float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else 0.0}
+
+
+def write_database(db_path: str | Path, cameras: dict[int, tuple[Camera, bool]],
+                   images: list[tuple[int, str, int]], keypoints: dict[int, np.ndarray],
+                   matches: dict[tuple[int, int], np.ndarray]) -> None:
+    """Create a COLMAP database from scratch.
+
+    cameras: camera_id -> (Camera, has_prior_focal_length); images: (image_id, name, camera_id);
+    keypoints: image_id -> (K, 2) dfsfm pixels; matches: (image_id0, image_id1) -> (M, 2) keypoint
+    indices. An existing file at `db_path` is replaced.
+    """
+    db_path = Path(db_path)
+    if db_path.exists():
+        db_path.unlink()
+    with pycolmap.Database.open(str(db_path)) as db:
+        with pycolmap.DatabaseTransaction(db):
+            for cid, (cam, prior) in cameras.items():
+                c = camera_to_colmap(cam, cid)
+                c.has_prior_focal_length = bool(prior)
+                db.write_camera(c, use_camera_id=True)
+            for iid, name, cid in images:  # COLMAP adds trivial rigs and frames when it reads them
+                db.write_image(pycolmap.Image(name=name, camera_id=cid, image_id=iid), use_image_id=True)
+            for iid, kp in keypoints.items():
+                db.write_keypoints(iid, to_colmap_xy(kp).astype(np.float32).reshape(-1, 2))
+            for (i, j), m in matches.items():
+                if len(m):
+                    db.write_matches(i, j, np.ascontiguousarray(m, dtype=np.uint32).reshape(-1, 2))
+
+
+def verify_matches(db_path: str | Path, pairs: list[tuple[str, str]], ransac_max_error: float,
+                   min_num_inliers: int = 15, min_inlier_ratio: float = 0.0,
+                   work_dir: str | Path | None = None) -> None:
+    """Geometric verification (RANSAC on F / E / H) of the raw matches of `pairs` in the database."""
+    work_dir = Path(work_dir or Path(db_path).parent)
+    pairs_txt = work_dir / "pairs.txt"
+    pairs_txt.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    opts = pycolmap.TwoViewGeometryOptions()
+    opts.ransac.max_error = float(ransac_max_error)
+    opts.min_num_inliers = int(min_num_inliers)
+    opts.min_inlier_ratio = float(min_inlier_ratio)
+    pycolmap.verify_matches(str(db_path), str(pairs_txt), options=opts)
+
+
+def verified_pair_counts(db_path: str | Path) -> list[tuple[str, str, int]]:
+    """(name0, name1, inliers) of every verified pair, most inliers first."""
+    with pycolmap.Database.open(str(db_path)) as db:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        ids, geoms = db.read_two_view_geometries()
+        out = []
+        for pair_id, g in zip(ids, geoms):
+            i, j = pycolmap.pair_id_to_image_pair(pair_id)
+            out.append((names[i], names[j], int(len(g.inlier_matches))))
+    return sorted(out, key=lambda r: -r[2])
+
+
+def incremental_options(max_error: float, min_num_matches: int, refine_intrinsics: bool,
+                        num_threads: int, seed: int, min_model_size: int = 3,
+                        init_min_tri_angle: float | None = None) -> pycolmap.IncrementalPipelineOptions:
+    """COLMAP's incremental mapper with the reprojection thresholds tied to `max_error` pixels."""
+    o = pycolmap.IncrementalPipelineOptions()
+    o.min_num_matches = int(min_num_matches)
+    o.min_model_size = int(min_model_size)
+    o.num_threads = int(num_threads)
+    o.random_seed = int(seed)
+    o.extract_colors = True
+    o.mapper.init_max_error = float(max_error)
+    o.mapper.abs_pose_max_error = float(max_error) * 3.0  # COLMAP's ratio (12 px for 4 px)
+    o.mapper.filter_max_reproj_error = float(max_error)
+    o.triangulation.complete_max_reproj_error = float(max_error)
+    o.triangulation.merge_max_reproj_error = float(max_error)
+    if init_min_tri_angle is not None:
+        o.mapper.init_min_tri_angle = float(init_min_tri_angle)
+    o.ba_refine_focal_length = refine_intrinsics
+    o.ba_refine_extra_params = refine_intrinsics
+    o.ba_refine_principal_point = False
+    o.mapper.abs_pose_refine_focal_length = refine_intrinsics
+    o.mapper.abs_pose_refine_extra_params = refine_intrinsics
+    return o
+
+
+def map_incremental(db_path: str | Path, image_dir: str | Path, out_dir: str | Path,
+                    options: pycolmap.IncrementalPipelineOptions, num_images: int,
+                    progress: bool = True) -> dict[int, pycolmap.Reconstruction]:
+    """pycolmap.incremental_mapping with a progress bar over registered images."""
+    from tqdm import tqdm
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with tqdm(total=num_images, desc="mapping", unit="img", disable=not progress) as bar:
+        def initial():
+            bar.update(2)
+
+        def next_image():
+            bar.update(1)
+
+        return pycolmap.incremental_mapping(str(db_path), str(image_dir), str(out_dir), options=options,
+                                            initial_image_pair_callback=initial,
+                                            next_image_callback=next_image)
+
+
+def map_global(db_path: str | Path, image_dir: str | Path, out_dir: str | Path, num_threads: int,
+               seed: int, min_num_matches: int) -> dict[int, pycolmap.Reconstruction]:
+    """pycolmap.global_mapping (GLOMAP): rotation averaging + global positioning."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    o = pycolmap.GlobalPipelineOptions()
+    o.num_threads = int(num_threads)
+    o.random_seed = int(seed)
+    o.min_num_matches = int(min_num_matches)
+    return pycolmap.global_mapping(str(db_path), str(image_dir), str(out_dir), options=o)
+
+
+def sift_database(db_path: str | Path, image_dir: str | Path, names: list[str], single_camera: bool,
+                  max_num_features: int, max_image_size: int, ransac_max_error: float,
+                  num_threads: int, sequential_overlap: int | None = None) -> None:
+    """COLMAP's own SIFT extraction + matching + verification (the detector-based baseline)."""
+    db_path = Path(db_path)
+    if db_path.exists():
+        db_path.unlink()
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "SIMPLE_RADIAL"
+    ext = pycolmap.FeatureExtractionOptions()
+    ext.num_threads = int(num_threads)
+    ext.max_image_size = int(max_image_size)
+    ext.sift.max_num_features = int(max_num_features)
+    mode = pycolmap.CameraMode.SINGLE if single_camera else pycolmap.CameraMode.PER_IMAGE
+    pycolmap.extract_features(str(db_path), str(image_dir), image_names=names, camera_mode=mode,
+                              reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu)
+    verif = pycolmap.TwoViewGeometryOptions()
+    verif.ransac.max_error = float(ransac_max_error)
+    match = pycolmap.FeatureMatchingOptions()
+    match.num_threads = int(num_threads)
+    if sequential_overlap:
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = int(sequential_overlap)
+        pycolmap.match_sequential(str(db_path), matching_options=match, pairing_options=pairing,
+                                  verification_options=verif, device=pycolmap.Device.cpu)
+    else:
+        pycolmap.match_exhaustive(str(db_path), matching_options=match, verification_options=verif,
+                                  device=pycolmap.Device.cpu)
+
+
+def set_log_level(verbose: bool) -> None:
+    pycolmap.logging.minloglevel = 0 if verbose else 2

@@ -1,0 +1,51 @@
+# python sfm.py images=PATH output=DIR [overrides]
+# With no images= it reconstructs the small synthetic demo scene (generated once, see `demo`).
+defaults:
+  - matcher: xfeat_star
+  - pairs: exhaustive
+  - _self_
+
+images: null            # a folder of images, or a scene folder (images/ inside)
+output: outputs/sfm     # run folder: cache/, database.db, coarse/, coarse.ply, summary.json
+seed: 0
+num_threads: -1         # COLMAP threads (-1: all cores)
+verbose: false          # COLMAP's own log
+
+quantization:
+  r: 8                  # grid cell in pixels: round(x / r) * r; 0 = raw sub-pixel keypoints
+
+camera:
+  mode: single          # single (one camera per image size) | per_image
+  known_intrinsics: false  # true: PINHOLE from the scene folder's intrins/, kept fixed
+  focal_prior_factor: 1.2  # focal = factor * max(W, H) when EXIF has none (COLMAP's default)
+
+verification:
+  ransac_max_error: 4.0 # px; the paper uses 4 (8 for high-resolution images)
+  min_num_inliers: 15
+  min_inlier_ratio: 0.3 # of a pair's matches; semi-dense matches of non-overlapping views are noise
+
+mapping:
+  mapper: incremental   # incremental (COLMAP) | global (GLOMAP)
+  max_error: 4.0        # px: initial pair, triangulation, filtering (absolute pose: 3x)
+  min_num_matches: 15
+  min_model_size: 3
+  init_min_tri_angle: 16.0  # degrees (COLMAP's default)
+
+refine:
+  iterations: 0         # coarse model only
+
+demo:                   # the scene used when images=null
+  out: outputs/demo_scene
+  seed: 0
+  num_views: 8
+  width: 640
+  height: 480
+  orbit_arc_deg: 100.0
+  texture: textured
+
+hydra:
+  run:
+    dir: ${output}
+  output_subdir: .hydra
+  job:
+    chdir: false

@@ -1,0 +1,376 @@
+"""The coarse SfM task: images -> pairs -> detector-free matches -> quantized keypoints -> COLMAP.
+
+`run_sfm(cfg)` is what `sfm.py` calls (tests call it with a composed config). Outputs in
+`cfg.output`:
+
+```
+cache/                 per-pair match cache (HDF5, keyed by matcher config; a rerun skips done pairs)
+database.db            COLMAP database of the quantized keypoints and matches
+coarse/                the largest coarse model (COLMAP binary)
+coarse_models/<k>/     every model COLMAP returned (when there is more than one)
+coarse.ply             its points
+summary.json           counts, errors, time and peak memory per stage
+```
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import tempfile
+import threading
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+from tqdm import tqdm
+
+from ..data.images import ImageReadError, focal_px_from_exif, list_images, load_image, read_exif_focal
+from ..data.scene import SceneFormatError, read_scene
+from ..geometry import Camera
+
+log = logging.getLogger("dfsfm")
+
+
+class SfMError(RuntimeError):
+    """A run that cannot go on; the message says why and names the input or option."""
+
+
+# ---- resources -----------------------------------------------------------------------------------
+def _rss_bytes() -> int:
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except OSError:  # not Linux: the process-lifetime peak is the best we have
+        import resource
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+@dataclass
+class StageLog:
+    stages: dict = field(default_factory=dict)
+
+    @contextmanager
+    def stage(self, name: str):
+        """Time a stage and sample its peak resident memory."""
+        peak = [_rss_bytes()]
+        stop = threading.Event()
+
+        def sample():
+            while not stop.wait(0.05):
+                peak[0] = max(peak[0], _rss_bytes())
+
+        t = threading.Thread(target=sample, daemon=True)
+        t.start()
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            stop.set()
+            t.join()
+            peak[0] = max(peak[0], _rss_bytes())
+            self.stages[name] = {"seconds": round(time.perf_counter() - start, 3),
+                                 "peak_memory_mb": round(peak[0] / 2 ** 20, 1)}
+
+
+# ---- inputs --------------------------------------------------------------------------------------
+@dataclass
+class ImageSet:
+    image_dir: Path
+    names: list[str]
+    sizes: dict[str, tuple[int, int]]  # name -> (W, H) of the upright image
+    paths: dict[str, Path]
+    intrinsics: dict[str, np.ndarray] | None = None  # from a scene folder's intrins/
+
+
+def resolve_inputs(cfg: DictConfig, progress: bool = True) -> ImageSet:
+    """The image folder of `cfg.images` (a folder of images or a scene folder), checked."""
+    if cfg.images is None:
+        root = make_demo_scene(cfg, progress)
+    else:
+        root = Path(str(cfg.images)).expanduser()
+    if not root.exists():
+        raise SfMError(f"images={root}: no such folder")
+    if not root.is_dir():
+        raise SfMError(f"images={root}: not a folder (give a folder of images or a scene folder)")
+    intrinsics = None
+    if (root / "images").is_dir():
+        image_dir = root / "images"
+        try:
+            scene = read_scene(root)
+        except SceneFormatError as e:
+            if cfg.camera.known_intrinsics:
+                raise SfMError(str(e)) from e
+            log.warning("scene folder ground truth ignored: %s", e)
+            scene = None
+        if scene is not None and scene.has_intrinsics:
+            intrinsics = {v.name: v.K for v in scene.views}
+    else:
+        image_dir = root
+    paths = list_images(image_dir)
+    if not paths:
+        raise SfMError(f"images={root}: no image files in {image_dir}")
+    names, sizes, ok_paths = [], {}, {}
+    for p in tqdm(paths, desc="read images", unit="img", disable=not progress or len(paths) < 50):
+        try:
+            img = load_image(p)
+        except ImageReadError as e:
+            log.warning("skipping %s", e)
+            continue
+        names.append(p.name)
+        sizes[p.name] = (img.shape[1], img.shape[0])
+        ok_paths[p.name] = p
+    if len(names) < 2:
+        raise SfMError(f"images={root}: {len(names)} readable image(s) in {image_dir}; SfM needs at least 2")
+    if cfg.camera.known_intrinsics and intrinsics is None:
+        raise SfMError(f"camera.known_intrinsics=true but {root} has no intrins/ folder with a K per image")
+    return ImageSet(image_dir, names, sizes, ok_paths, intrinsics)
+
+
+def make_demo_scene(cfg: DictConfig, progress: bool = True) -> Path:
+    """Generate (once; cached by configuration) the small synthetic scene used when no images are given."""
+    from ..data.synthetic import SyntheticConfig, generate
+
+    demo = OmegaConf.to_container(cfg.demo, resolve=True)
+    out = Path(demo.pop("out"))
+    return generate(SyntheticConfig(out=str(out), **demo), progress=progress)
+
+
+# ---- cameras -------------------------------------------------------------------------------------
+def build_cameras(cfg: DictConfig, images: ImageSet):
+    """COLMAP cameras and the camera of each image.
+
+    Unknown intrinsics (default): SIMPLE_RADIAL, focal from EXIF when present, else
+    `camera.focal_prior_factor * max(W, H)` (COLMAP's default prior, 1.2), principal point at the
+    image centre, k = 0; refined by bundle adjustment. `camera.mode=single` shares one camera when all
+    images have the same size (else falls back to one per size), `per_image` gives each its own.
+    `camera.known_intrinsics=true`: PINHOLE from the scene folder's intrins/, kept fixed.
+    Returns (cameras: id -> (Camera, has_prior_focal), image_camera: name -> id, focal_sources).
+    """
+    mode = cfg.camera.mode
+    if mode not in ("single", "per_image"):
+        raise SfMError(f"camera.mode={mode!r} is not one of single, per_image")
+    cameras: dict[int, tuple[Camera, bool]] = {}
+    image_camera: dict[str, int] = {}
+    sources = {"exif": 0, "prior": 0, "known": 0}
+    shared: dict[tuple, int] = {}
+    for name in images.names:
+        w, h = images.sizes[name]
+        if cfg.camera.known_intrinsics:
+            K = images.intrinsics[name]
+            cam, prior = Camera.from_K(K, w, h), True
+            sources["known"] += 1
+            key = (w, h, tuple(np.round(K.ravel(), 6))) if mode == "single" else name
+        else:
+            f = focal_px_from_exif(read_exif_focal(images.paths[name]), w, h)
+            prior = f is not None
+            sources["exif" if prior else "prior"] += 1
+            if f is None:
+                f = float(cfg.camera.focal_prior_factor) * max(w, h)
+            cam = Camera("SIMPLE_RADIAL", w, h, np.array([f, (w - 1) / 2, (h - 1) / 2, 0.0]))
+            key = (w, h) if mode == "single" else name
+        if key not in shared:
+            shared[key] = len(cameras) + 1
+            cameras[shared[key]] = (cam, prior)
+        image_camera[name] = shared[key]
+    return cameras, image_camera, sources
+
+
+# ---- the task ------------------------------------------------------------------------------------
+def validate_config(cfg: DictConfig) -> None:
+    r = cfg.quantization.r
+    if not isinstance(r, (int, float)) or r < 0:
+        raise SfMError(f"quantization.r={r!r} must be a number >= 0 (0 disables quantization)")
+    if cfg.refine.iterations != 0:
+        raise SfMError(f"refine.iterations={cfg.refine.iterations}: only 0 (coarse model) is available")
+    if cfg.mapping.mapper not in ("incremental", "global"):
+        raise SfMError(f"mapping.mapper={cfg.mapping.mapper!r} is not one of incremental, global")
+    for key in ("ransac_max_error", "max_error"):
+        section = cfg.verification if key == "ransac_max_error" else cfg.mapping
+        if section[key] <= 0:
+            raise SfMError(f"{'verification' if key == 'ransac_max_error' else 'mapping'}.{key} must be > 0")
+
+
+def _atomic_write_json(path: Path, data: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    os.replace(tmp, path)
+
+
+def _file_digest(path: Path) -> str:
+    import hashlib
+
+    h = hashlib.sha1()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]], out: Path,
+                progress: bool = True):
+    """Run the matcher on every pair not in the cache; returns {pair: Matches} and the matcher name."""
+    from .match_cache import MatchCache
+
+    matcher = instantiate(cfg.matcher)
+    cache_dir = out / "cache"
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    results = {}
+    loaded: dict[str, np.ndarray] = {}
+
+    def image(name):
+        if name not in loaded:
+            if len(loaded) > 64:
+                loaded.pop(next(iter(loaded)))
+            loaded[name] = load_image(images.paths[name])
+        return loaded[name]
+
+    # Cache entries are keyed by image content too: a rerun on edited or different images with the
+    # same names never reuses stale matches.
+    digest = {n: _file_digest(images.paths[n]) for n in {x for p in pairs for x in p}}
+
+    def key(pair):
+        return (f"{pair[0]}#{digest[pair[0]]}", f"{pair[1]}#{digest[pair[1]]}")
+
+    with MatchCache(cache_dir, matcher.config_key()) as cache:
+        todo = [p for p in pairs if key(p) not in cache]
+        if len(todo) < len(pairs):
+            log.info("match cache: %d of %d pairs already matched", len(pairs) - len(todo), len(pairs))
+        batch = max(1, int(getattr(matcher, "batch_size", 1) or 1))
+        with tqdm(total=len(todo), desc=f"matching ({matcher.name})", unit="pair",
+                  disable=not progress) as bar:
+            for k in range(0, len(todo), batch):
+                chunk = todo[k:k + batch]
+                outs = matcher.match_batch([(image(a), image(b)) for a, b in chunk])
+                for pair, m in zip(chunk, outs):
+                    cache.put(key(pair), m)
+                bar.update(len(chunk))
+        for pair in pairs:
+            results[pair] = cache.get(key(pair))
+    return results, matcher.name
+
+
+def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
+    """Coarse SfM from a folder of images; returns the summary (also written to summary.json)."""
+    from . import colmap
+    from .quantization import build_keypoints, quantize_matches
+
+    validate_config(cfg)
+    colmap.set_log_level(bool(cfg.verbose))
+    out = Path(str(cfg.output)).expanduser()
+    out.mkdir(parents=True, exist_ok=True)
+    stages = StageLog()
+    summary: dict = {"output": str(out)}
+
+    with stages.stage("inputs"):
+        images = resolve_inputs(cfg, progress)
+    summary["images"] = {"total": len(images.names), "folder": str(images.image_dir)}
+    log.info("%d images in %s", len(images.names), images.image_dir)
+    cameras, image_camera, focal_sources = build_cameras(cfg, images)
+    summary["cameras"] = {"count": len(cameras), "focal_sources": focal_sources}
+    image_ids = {name: k + 1 for k, name in enumerate(images.names)}
+    db_path = out / "database.db"
+    matcher_name = cfg.matcher.get("name", "unknown")
+
+    if matcher_name == "sift":
+        with stages.stage("matching"):
+            pairs_mode = cfg.pairs.get("_target_", "").rsplit(".", 1)[-1]
+            colmap.sift_database(db_path, images.image_dir, images.names, cfg.camera.mode == "single",
+                                 cfg.matcher.max_num_features, cfg.matcher.resize_max,
+                                 cfg.verification.ransac_max_error, cfg.num_threads,
+                                 sequential_overlap=cfg.pairs.window if pairs_mode == "SequentialPairs" else None)
+        summary["pairs"] = len(images.names) * (len(images.names) - 1) // 2
+    else:
+        with stages.stage("pairs"):
+            selector = instantiate(cfg.pairs)
+            pairs = selector(images.names, lambda n: load_image(images.paths[n]))
+        summary["pairs"] = len(pairs)
+        with stages.stage("matching"):
+            raw, matcher_name = match_pairs(cfg, images, pairs, out, progress)
+        with stages.stage("quantization"):
+            r = cfg.quantization.r
+            q = {p: quantize_matches(m, r, size0=images.sizes[p[0]], size1=images.sizes[p[1]])
+                 for p, m in raw.items()}
+            keypoints, index_matches = build_keypoints(q, r)
+        n_raw = int(sum(len(m) for m in raw.values()))
+        n_q = int(sum(len(m) for m in index_matches.values()))
+        kp_counts = [len(keypoints.get(n, ())) for n in images.names]
+        summary["matches"] = {"raw": n_raw, "quantized": n_q, "quantization_r": r,
+                              "mean_keypoints_per_image": float(np.mean(kp_counts))}
+        with stages.stage("database"):
+            colmap.write_database(
+                db_path, cameras, [(image_ids[n], n, image_camera[n]) for n in images.names],
+                {image_ids[n]: keypoints.get(n, np.zeros((0, 2))) for n in images.names},
+                {(image_ids[a], image_ids[b]): m for (a, b), m in index_matches.items()})
+        with stages.stage("verification"):
+            colmap.verify_matches(db_path, pairs, cfg.verification.ransac_max_error,
+                                  cfg.verification.min_num_inliers, cfg.verification.min_inlier_ratio,
+                                  work_dir=out)
+    verified = colmap.verified_pair_counts(db_path)
+    summary["verified_pairs"] = len(verified)
+
+    with stages.stage("mapping"):
+        models_dir = Path(tempfile.mkdtemp(prefix=".models-", dir=out))
+        try:
+            if cfg.mapping.mapper == "incremental":
+                opts = colmap.incremental_options(
+                    cfg.mapping.max_error, cfg.mapping.min_num_matches,
+                    refine_intrinsics=not cfg.camera.known_intrinsics, num_threads=cfg.num_threads,
+                    seed=cfg.seed, min_model_size=cfg.mapping.min_model_size,
+                    init_min_tri_angle=cfg.mapping.init_min_tri_angle)
+                models = colmap.map_incremental(db_path, images.image_dir, models_dir, opts,
+                                                len(images.names), progress)
+            else:
+                models = colmap.map_global(db_path, images.image_dir, models_dir, cfg.num_threads,
+                                           cfg.seed, cfg.mapping.min_num_matches)
+        finally:
+            shutil.rmtree(models_dir, ignore_errors=True)
+    if not models:
+        best = verified[0] if verified else None
+        why = (f"the best pair ({best[0]}, {best[1]}) had {best[2]} verified matches"
+               if best else "no image pair survived geometric verification")
+        _atomic_write_json(out / "summary.json", {**summary, "stages": stages.stages, "error": why})
+        raise SfMError(f"no model could be built from {len(images.names)} images: {why} "
+                       f"(mapping.min_num_matches={cfg.mapping.min_num_matches}, "
+                       f"verification.ransac_max_error={cfg.verification.ransac_max_error})")
+    ranked = sorted(models.values(), key=lambda m: (-m.num_reg_images(), -m.num_points3D()))
+    coarse = ranked[0]
+    _replace_model(coarse, out / "coarse")
+    shutil.rmtree(out / "coarse_models", ignore_errors=True)
+    if len(ranked) > 1:
+        for k, m in enumerate(ranked):
+            _replace_model(m, out / "coarse_models" / str(k))
+    coarse.export_PLY(str(out / "coarse.ply"))
+    stats = colmap.reconstruction_stats(coarse)
+    registered = {coarse.images[i].name for i in coarse.reg_image_ids()}
+    summary.update({
+        "matcher": matcher_name,
+        "models": [colmap.reconstruction_stats(m) for m in ranked],
+        "coarse": stats,
+        "unregistered": [n for n in images.names if n not in registered],
+        "stages": stages.stages,
+    })
+    from .report import gt_comparison
+    gt = gt_comparison(out / "coarse", images.image_dir.parent) if images.image_dir.name == "images" else None
+    if gt is not None:
+        summary["ground_truth"] = gt
+    _atomic_write_json(out / "summary.json", summary)
+    return summary
+
+
+def _replace_model(rec, path: Path) -> None:
+    """Write a model into `path` atomically (temporary folder, then rename)."""
+    from .colmap import write_model
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}-", dir=path.parent))
+    write_model(rec, tmp)
+    if path.exists():
+        shutil.rmtree(path)
+    os.replace(tmp, path)

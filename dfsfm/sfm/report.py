@@ -1,0 +1,65 @@
+"""Console report of an SfM run; compares with ground truth when the input has poses/."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def gt_comparison(model_dir: Path, scene_root: Path) -> dict | None:
+    """Pose errors of a model against a scene folder's poses/ (None without ground truth)."""
+    from ..data.scene import SceneFormatError, read_scene
+    from ..eval.poses import pairwise_pose_errors, pose_auc
+    from .colmap import read_model
+
+    try:
+        scene = read_scene(scene_root)
+    except SceneFormatError:
+        return None
+    if not scene.has_poses:
+        return None
+    model = read_model(model_dir)
+    est = {im.name: im.cam_from_world for im in model.images.values() if im.cam_from_world is not None}
+    gt = {v.name: v.cam_from_world for v in scene.views}
+    err = pairwise_pose_errors(gt, est)
+    finite = err["max"][np.isfinite(err["max"])]
+    auc = pose_auc(err["max"])
+    out = {"pairs": len(err["max"]), "auc": auc,
+           "median_rotation_error_deg": float(np.median(err["R"][np.isfinite(err["R"])])) if len(finite) else None,
+           "max_rotation_error_deg": float(np.max(err["R"][np.isfinite(err["R"])])) if len(finite) else None,
+           "median_translation_error_deg": float(np.median(err["t"][np.isfinite(err["t"])])) if len(finite) else None}
+    if scene.has_intrinsics:
+        focal_gt = {v.name: float(v.K[0, 0]) for v in scene.views}
+        rel = [abs(float(model.cameras[im.camera_id].focal[0]) - focal_gt[im.name]) / focal_gt[im.name]
+               for im in model.images.values() if im.cam_from_world is not None]
+        out["median_focal_error_pct"] = float(np.median(rel) * 100)
+    return out
+
+
+def print_summary(summary: dict, cfg=None) -> None:
+    c = summary["coarse"]
+    lines = [f"images      {c['registered_images']}/{summary['images']['total']} registered"
+             f" ({summary['cameras']['count']} camera(s))",
+             f"matcher     {summary['matcher']}  pairs={summary['pairs']}  verified={summary['verified_pairs']}"]
+    if "matches" in summary:
+        m = summary["matches"]
+        lines.append(f"matches     raw={m['raw']}  quantized(r={m['quantization_r']})={m['quantized']}  "
+                     f"keypoints/image={m['mean_keypoints_per_image']:.0f}")
+    lines.append(f"points      {c['points']}  track length={c['mean_track_length']:.2f}  "
+                 f"reprojection error={c['mean_reprojection_error']:.3f} px")
+    lines.append("stages      " + "  ".join(f"{k}={v['seconds']:.1f}s/{v['peak_memory_mb']:.0f}MB"
+                                          for k, v in summary["stages"].items()))
+    if summary.get("unregistered"):
+        lines.append(f"unregistered {', '.join(summary['unregistered'])}")
+    gt = summary.get("ground_truth")
+    if gt:
+        auc = "  ".join(f"@{k}°={v:.1f}" for k, v in gt["auc"].items())
+        lines.append(f"vs GT       pose AUC {auc}")
+        lines.append(f"            rotation error median={gt['median_rotation_error_deg']:.3f}° "
+                     f"max={gt['max_rotation_error_deg']:.3f}°; translation median="
+                     f"{gt['median_translation_error_deg']:.3f}°"
+                     + (f"; focal error median={gt['median_focal_error_pct']:.2f}%"
+                        if "median_focal_error_pct" in gt else ""))
+    lines.append(f"output      {summary['output']}/coarse (COLMAP), coarse.ply, summary.json")
+    print("\n".join(lines))

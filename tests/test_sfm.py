@@ -1,0 +1,150 @@
+"""Coarse SfM end to end on synthetic scenes, against ground truth."""
+
+import json
+import logging
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from hydra import compose, initialize_config_dir
+
+from dfsfm.data.scene import read_scene
+from dfsfm.data.synthetic import SyntheticConfig, generate
+from dfsfm.eval.poses import pairwise_pose_errors
+from dfsfm.sfm.colmap import read_model
+from dfsfm.sfm.pipeline import SfMError, run_sfm
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def sfm_config(**overrides):
+    args = [f"{k}={v}" for k, v in overrides.items()]
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        return compose(config_name="sfm", overrides=args)
+
+
+@pytest.fixture(scope="module")
+def textured_scene(tmp_path_factory):
+    out = tmp_path_factory.mktemp("scenes") / "textured8"
+    return generate(SyntheticConfig(out=str(out), seed=0, num_views=8, width=640, height=480,
+                                    orbit_arc_deg=100.0, megadepth=False, ply=False), progress=False)
+
+
+@pytest.fixture(scope="module")
+def coarse_run(textured_scene, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "coarse"
+    cfg = sfm_config(images=str(textured_scene), output=str(out))
+    return run_sfm(cfg, progress=False), out
+
+
+def test_registers_every_image_within_2_degrees(coarse_run, textured_scene):
+    summary, out = coarse_run
+    assert summary["coarse"]["registered_images"] == 8
+    model = read_model(out / "coarse")
+    scene = read_scene(textured_scene)
+    gt = {v.name: v.cam_from_world for v in scene.views}
+    est = {im.name: im.cam_from_world for im in model.images.values() if im.cam_from_world is not None}
+    err = pairwise_pose_errors(gt, est)
+    assert np.all(np.isfinite(err["R"]))
+    assert err["R"].max() < 2.0, err["R"]
+    assert (out / "coarse.ply").is_file()
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert on_disk["coarse"]["points"] > 100
+    for stage in ("matching", "quantization", "mapping"):
+        assert on_disk["stages"][stage]["seconds"] >= 0 and on_disk["stages"][stage]["peak_memory_mb"] > 0
+    assert on_disk["ground_truth"]["max_rotation_error_deg"] < 2.0
+
+
+def test_rerun_reuses_match_cache(coarse_run, textured_scene, caplog):
+    summary, out = coarse_run
+    cfg = sfm_config(images=str(textured_scene), output=str(out))
+    with caplog.at_level(logging.INFO, logger="dfsfm"):
+        again = run_sfm(cfg, progress=False)
+    assert "28 of 28 pairs already matched" in caplog.text
+    assert again["stages"]["matching"]["seconds"] < summary["stages"]["matching"]["seconds"]
+    assert again["matches"] == summary["matches"]
+
+
+def test_cache_is_keyed_by_image_content(textured_scene, tmp_path, caplog):
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    for k in range(4):
+        (folder / f"{k:03d}.png").write_bytes((textured_scene / "images" / f"{k:03d}.png").read_bytes())
+    cfg = sfm_config(images=str(folder), output=str(tmp_path / "o"))
+    run_sfm(cfg, progress=False)
+    # same name, other picture: its three pairs are matched again, the other three are reused
+    (folder / "003.png").write_bytes((textured_scene / "images" / "005.png").read_bytes())
+    with caplog.at_level(logging.INFO, logger="dfsfm"):
+        run_sfm(cfg, progress=False)
+    assert "3 of 6 pairs already matched" in caplog.text
+
+
+def test_quantization_merges_keypoints(coarse_run, textured_scene, tmp_path):
+    """r=0 keeps raw sub-pixel keypoints: more, shorter tracks' worth of keypoints per image."""
+    summary, _ = coarse_run
+    cfg = sfm_config(images=str(textured_scene), output=str(tmp_path / "raw"), **{"quantization.r": 0})
+    raw = run_sfm(cfg, progress=False)
+    assert raw["matches"]["mean_keypoints_per_image"] > summary["matches"]["mean_keypoints_per_image"]
+
+
+def test_known_intrinsics_keeps_focal(textured_scene, tmp_path):
+    cfg = sfm_config(images=str(textured_scene), output=str(tmp_path / "known"),
+                     **{"camera.known_intrinsics": "true"})
+    summary = run_sfm(cfg, progress=False)
+    assert summary["coarse"]["registered_images"] == 8
+    K = read_scene(textured_scene).views[0].K
+    model = read_model(tmp_path / "known" / "coarse")
+    for cam in model.cameras.values():
+        np.testing.assert_allclose(cam.focal, [K[0, 0], K[1, 1]])
+    assert summary["ground_truth"]["median_focal_error_pct"] < 1e-6
+
+
+def test_corrupt_images_are_skipped_and_too_few_is_an_error(textured_scene, tmp_path, caplog):
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    for name in ("000.png", "001.png", "002.png"):
+        (folder / name).write_bytes((textured_scene / "images" / name).read_bytes())
+    (folder / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0 not really a jpeg")
+    with caplog.at_level(logging.WARNING, logger="dfsfm"):
+        summary = run_sfm(sfm_config(images=str(folder), output=str(tmp_path / "o1")), progress=False)
+    assert "broken.jpg" in caplog.text
+    assert summary["images"]["total"] == 3
+    for name in ("001.png", "002.png"):
+        (folder / name).unlink()
+    with pytest.raises(SfMError, match="1 readable image"):
+        run_sfm(sfm_config(images=str(folder), output=str(tmp_path / "o2")), progress=False)
+
+
+def test_unrelated_images_explain_the_failure(tmp_path):
+    folder = tmp_path / "noise"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for k in range(2):
+        cv2.imwrite(str(folder / f"{k}.png"), (rng.random((240, 320, 3)) * 255).astype(np.uint8))
+    with pytest.raises(SfMError, match="no model could be built from 2 images"):
+        run_sfm(sfm_config(images=str(folder), output=str(tmp_path / "o")), progress=False)
+    assert "error" in json.loads((tmp_path / "o" / "summary.json").read_text())
+
+
+@pytest.mark.parametrize("override,message", [
+    ({"quantization.r": -1}, "quantization.r=-1"),
+    ({"camera.mode": "shared"}, "camera.mode='shared'"),
+    ({"mapping.mapper": "magic"}, "mapping.mapper='magic'"),
+    ({"images": "/nonexistent/folder"}, "no such folder"),
+])
+def test_bad_config_values(tmp_path, override, message):
+    with pytest.raises(SfMError, match=message.replace(".", r"\.").replace("(", r"\(")):
+        run_sfm(sfm_config(output=str(tmp_path / "o"), **override), progress=False)
+
+
+def test_cli_reports_errors_with_exit_code(tmp_path):
+    res = subprocess.run([sys.executable, str(ROOT / "sfm.py"), f"images={tmp_path}/missing",
+                          f"output={tmp_path}/o"], capture_output=True, text=True, cwd=ROOT)
+    assert res.returncode == 1
+    assert "no such folder" in res.stderr + res.stdout
+    res = subprocess.run([sys.executable, str(ROOT / "sfm.py"), "quantisation.r=4", f"output={tmp_path}/o"],
+                         capture_output=True, text=True, cwd=ROOT)
+    assert res.returncode != 0 and "quantisation" in res.stderr
