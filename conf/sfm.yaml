@@ -15,9 +15,10 @@ quantization:
   r: 8                  # grid cell in pixels: round(x / r) * r; 0 = raw sub-pixel keypoints
 
 camera:
-  mode: single          # single (one camera per image size) | per_image
+  mode: auto            # auto (single when size and EXIF camera agree) | single (one per image size) | per_image
   known_intrinsics: false  # true: PINHOLE from the scene folder's intrins/, kept fixed
   focal_prior_factor: 1.2  # focal = factor * max(W, H) when EXIF has none (COLMAP's default)
+  plausible_focal_ratio: [0.25, 6.0]  # refined focal / max(W, H) outside this is flagged in summary.json
 
 verification:
   ransac_max_error: 4.0 # px; the paper uses 4 (8 for high-resolution images)

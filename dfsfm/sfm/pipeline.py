@@ -148,14 +148,20 @@ def build_cameras(cfg: DictConfig, images: ImageSet):
 
     Unknown intrinsics (default): SIMPLE_RADIAL, focal from EXIF when present, else
     `camera.focal_prior_factor * max(W, H)` (COLMAP's default prior, 1.2), principal point at the
-    image centre, k = 0; refined by bundle adjustment. `camera.mode=single` shares one camera when all
-    images have the same size (else falls back to one per size), `per_image` gives each its own.
+    image centre, k = 0; refined by bundle adjustment. `camera.mode=single` shares one camera among
+    images of the same size, `per_image` gives each its own, `auto` is `single` when every image has
+    the same size and EXIF camera make/model (or none), else `per_image`.
     `camera.known_intrinsics=true`: PINHOLE from the scene folder's intrins/, kept fixed.
     Returns (cameras: id -> (Camera, has_prior_focal), image_camera: name -> id, focal_sources).
     """
     mode = cfg.camera.mode
-    if mode not in ("single", "per_image"):
-        raise SfMError(f"camera.mode={mode!r} is not one of single, per_image")
+    if mode not in ("auto", "single", "per_image"):
+        raise SfMError(f"camera.mode={mode!r} is not one of auto, single, per_image")
+    exif = {} if cfg.camera.known_intrinsics else {n: read_exif_focal(images.paths[n]) or {} for n in images.names}
+    if mode == "auto":
+        bodies = {(images.sizes[n], exif.get(n, {}).get("make"), exif.get(n, {}).get("model"))
+                  for n in images.names}
+        mode = "single" if len(bodies) == 1 else "per_image"
     cameras: dict[int, tuple[Camera, bool]] = {}
     image_camera: dict[str, int] = {}
     sources = {"exif": 0, "prior": 0, "known": 0}
@@ -168,7 +174,7 @@ def build_cameras(cfg: DictConfig, images: ImageSet):
             sources["known"] += 1
             key = (w, h, tuple(np.round(K.ravel(), 6))) if mode == "single" else name
         else:
-            f = focal_px_from_exif(read_exif_focal(images.paths[name]), w, h)
+            f = focal_px_from_exif(exif[name] or None, w, h)
             prior = f is not None
             sources["exif" if prior else "prior"] += 1
             if f is None:
@@ -179,7 +185,7 @@ def build_cameras(cfg: DictConfig, images: ImageSet):
             shared[key] = len(cameras) + 1
             cameras[shared[key]] = (cam, prior)
         image_camera[name] = shared[key]
-    return cameras, image_camera, sources
+    return cameras, image_camera, {"mode": mode, **sources}
 
 
 # ---- the task ------------------------------------------------------------------------------------
@@ -273,7 +279,8 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
     summary["images"] = {"total": len(images.names), "folder": str(images.image_dir)}
     log.info("%d images in %s", len(images.names), images.image_dir)
     cameras, image_camera, focal_sources = build_cameras(cfg, images)
-    summary["cameras"] = {"count": len(cameras), "focal_sources": focal_sources}
+    summary["cameras"] = {"count": len(cameras), "mode": focal_sources.pop("mode"),
+                          "focal_sources": focal_sources}
     image_ids = {name: k + 1 for k, name in enumerate(images.names)}
     db_path = out / "database.db"
     matcher_name = cfg.matcher.get("name", "unknown")
@@ -281,7 +288,7 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
     if matcher_name == "sift":
         with stages.stage("matching"):
             pairs_mode = cfg.pairs.get("_target_", "").rsplit(".", 1)[-1]
-            colmap.sift_database(db_path, images.image_dir, images.names, cfg.camera.mode == "single",
+            colmap.sift_database(db_path, images.image_dir, images.names, summary["cameras"]["mode"] == "single",
                                  cfg.matcher.max_num_features, cfg.matcher.resize_max,
                                  cfg.verification.ransac_max_error, cfg.num_threads,
                                  sequential_overlap=cfg.pairs.window if pairs_mode == "SequentialPairs" else None)
@@ -356,12 +363,36 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
         "unregistered": [n for n in images.names if n not in registered],
         "stages": stages.stages,
     })
+    summary["warnings"] = focal_warnings(coarse, cfg.camera.plausible_focal_ratio)
+    for w in summary["warnings"]:
+        log.warning("%s", w)
     from .report import gt_comparison
     gt = gt_comparison(out / "coarse", images.image_dir.parent) if images.image_dir.name == "images" else None
     if gt is not None:
         summary["ground_truth"] = gt
     _atomic_write_json(out / "summary.json", summary)
     return summary
+
+
+def focal_warnings(rec, plausible_ratio) -> list[str]:
+    """Cameras whose refined focal length is implausible for their image size.
+
+    A focal below `plausible_ratio[0] * max(W, H)` (a field of view wider than ~127 deg for 0.25) or
+    above `plausible_ratio[1] * max(W, H)` (narrower than ~10 deg for 6) usually means the model
+    collapsed (e.g. matches on a uniform background) or ran away (a weakly constrained camera).
+    """
+    from .colmap import camera_from_colmap
+
+    lo, hi = (float(v) for v in plausible_ratio)
+    out = []
+    for cid, c in sorted(rec.cameras.items()):
+        cam = camera_from_colmap(c)
+        ratio = float(cam.focal.max()) / max(cam.width, cam.height)
+        if not lo <= ratio <= hi:
+            out.append(f"camera {cid} ({cam.width}x{cam.height}): refined focal {float(cam.focal.max()):.1f} px "
+                       f"is {ratio:.2f} x the longest image side, outside camera.plausible_focal_ratio="
+                       f"[{lo}, {hi}]; the model is likely wrong")
+    return out
 
 
 def _replace_model(rec, path: Path) -> None:

@@ -1,0 +1,85 @@
+"""Camera set-up of the coarse stage: EXIF focal priors, camera.mode, the focal sanity guard."""
+
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+from hydra import compose, initialize_config_dir
+from PIL import Image
+
+from dfsfm.sfm.colmap import camera_to_colmap
+from dfsfm.geometry import Camera
+from dfsfm.sfm.pipeline import ImageSet, SfMError, build_cameras, focal_warnings
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def cfg(**overrides):
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        return compose(config_name="sfm", overrides=[f"{k}={v}" for k, v in overrides.items()])
+
+
+def write(path: Path, size, focal_35mm=None, model=None):
+    img = Image.fromarray(np.full((size[1], size[0], 3), 128, np.uint8))
+    exif = Image.Exif()
+    if model:
+        exif[0x010F] = "Maker"
+        exif[0x0110] = model
+    if focal_35mm:
+        sub = exif.get_ifd(0x8769)
+        sub[0xA405] = focal_35mm
+    img.save(path, exif=exif)
+    return path
+
+
+def image_set(tmp_path, specs):
+    paths = {}
+    for name, size, f35, model in specs:
+        paths[name] = write(tmp_path / name, size, f35, model)
+    return ImageSet(tmp_path, list(paths), {n: s for n, s, _, _ in specs}, paths)
+
+
+def test_exif_35mm_focal_becomes_a_prior(tmp_path):
+    images = image_set(tmp_path, [("a.jpg", (600, 400), 28, "X1"), ("b.jpg", (600, 400), None, None)])
+    cameras, image_camera, info = build_cameras(cfg(**{"camera.mode": "per_image"}), images)
+    cam_a, prior_a = cameras[image_camera["a.jpg"]]
+    cam_b, prior_b = cameras[image_camera["b.jpg"]]
+    assert prior_a and cam_a.model == "SIMPLE_RADIAL"
+    np.testing.assert_allclose(float(cam_a.focal[0]), 28 / 36 * 600)
+    assert not prior_b  # no EXIF: the documented size prior, not marked as a prior
+    np.testing.assert_allclose(float(cam_b.focal[0]), 1.2 * 600)
+    assert info["exif"] == 1 and info["prior"] == 1
+    # the prior reaches COLMAP's camera
+    c = camera_to_colmap(cam_a, 1)
+    c.has_prior_focal_length = prior_a
+    assert c.has_prior_focal_length
+
+
+def test_camera_mode_auto(tmp_path):
+    same = image_set(tmp_path, [("a.jpg", (600, 400), 28, "X1"), ("b.jpg", (600, 400), 28, "X1")])
+    cameras, image_camera, info = build_cameras(cfg(), same)
+    assert info["mode"] == "single" and len(cameras) == 1
+    (tmp_path / "mixed").mkdir()
+    mixed = image_set(tmp_path / "mixed", [("a.jpg", (600, 400), 28, "X1"), ("b.jpg", (600, 400), 28, "X1"),
+                                           ("c.jpg", (400, 300), 28, "X1")])
+    cameras, image_camera, info = build_cameras(cfg(), mixed)
+    assert info["mode"] == "per_image" and len(cameras) == 3
+    (tmp_path / "bodies").mkdir()
+    bodies = image_set(tmp_path / "bodies", [("a.jpg", (600, 400), 28, "X1"), ("b.jpg", (600, 400), 28, "Y2")])
+    assert build_cameras(cfg(), bodies)[2]["mode"] == "per_image"
+    # single with mixed sizes: one camera per size
+    cameras, _, info = build_cameras(cfg(**{"camera.mode": "single"}), mixed)
+    assert info["mode"] == "single" and len(cameras) == 2
+    with pytest.raises(SfMError, match="camera.mode='shared'"):
+        build_cameras(cfg(**{"camera.mode": "shared"}), mixed)
+
+
+def test_focal_guard_flags_collapsed_and_runaway_focals():
+    rec = pycolmap.Reconstruction()
+    for cid, f in ((1, 700.0), (2, 60.0), (3, 2e6)):
+        rec.add_camera_with_trivial_rig(camera_to_colmap(Camera("SIMPLE_RADIAL", 640, 480, np.array([f, 319.5, 239.5, 0])), cid))
+    warnings = focal_warnings(rec, (0.25, 6.0))
+    assert len(warnings) == 2
+    assert warnings[0].startswith("camera 2") and "0.09 x" in warnings[0]
+    assert warnings[1].startswith("camera 3")
