@@ -14,6 +14,16 @@ verbose: false          # COLMAP's own log
 quantization:
   r: 8                  # grid cell in pixels: round(x / r) * r; 0 = raw sub-pixel keypoints
 
+filters:                # between matching and quantization; counts removed go to summary.json
+  min_score: 0.0        # extra confidence threshold on the matcher's scores
+  mutual: false         # match each pair both ways, keep matches both directions agree on
+  mutual_tolerance: 4.0 # px
+  background:           # drop matches on nearly uniform dark regions (studio backdrops)
+    enabled: false
+    dark: 30.0          # mean 8-bit intensity below this ...
+    flat: 4.0           # ... and local standard deviation below this
+    window: 9           # px box for the local statistics
+
 camera:
   mode: auto            # auto (single when size and EXIF camera agree) | single (one per image size) | per_image
   known_intrinsics: false  # true: PINHOLE from the scene folder's intrins/, kept fixed

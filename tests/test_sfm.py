@@ -148,3 +148,19 @@ def test_cli_reports_errors_with_exit_code(tmp_path):
     res = subprocess.run([sys.executable, str(ROOT / "sfm.py"), "quantisation.r=4", f"output={tmp_path}/o"],
                          capture_output=True, text=True, cwd=ROOT)
     assert res.returncode != 0 and "quantisation" in res.stderr
+
+
+def test_filters_run_in_the_pipeline(textured_scene, tmp_path, caplog):
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    for k in range(4):
+        (folder / f"{k:03d}.png").write_bytes((textured_scene / "images" / f"{k:03d}.png").read_bytes())
+    cfg = sfm_config(images=str(folder), output=str(tmp_path / "o"),
+                     **{"filters.mutual": "true", "filters.background.enabled": "true", "filters.min_score": 0.3})
+    summary = run_sfm(cfg, progress=False)
+    removed = summary["matches"]["removed_by_filter"]
+    assert set(removed) == {"min_score", "background", "mutual"} and removed["mutual"] > 0
+    assert summary["coarse"]["registered_images"] == 4
+    with caplog.at_level(logging.INFO, logger="dfsfm"):
+        run_sfm(cfg, progress=False)
+    assert "12 of 12 pairs already matched" in caplog.text  # forward and reverse matchings cached

@@ -220,14 +220,17 @@ def _file_digest(path: Path) -> str:
 
 
 def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]], out: Path,
-                progress: bool = True):
-    """Run the matcher on every pair not in the cache; returns {pair: Matches} and the matcher name."""
+                progress: bool = True, both_ways: bool = False):
+    """Run the matcher on every pair not in the cache.
+
+    Returns ({pair: Matches}, {pair: Matches of the reverse matching, image 1 -> image 0} (empty
+    unless `both_ways`), matcher name).
+    """
     from .match_cache import MatchCache
 
     matcher = instantiate(cfg.matcher)
     cache_dir = out / "cache"
     cache_dir.mkdir(parents=True, exist_ok=True)
-    results = {}
     loaded: dict[str, np.ndarray] = {}
 
     def image(name):
@@ -238,28 +241,57 @@ def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]],
         return loaded[name]
 
     # Cache entries are keyed by image content too: a rerun on edited or different images with the
-    # same names never reuses stale matches.
+    # same names never reuses stale matches. A reverse matching is stored under its own key.
     digest = {n: _file_digest(images.paths[n]) for n in {x for p in pairs for x in p}}
 
-    def key(pair):
-        return (f"{pair[0]}#{digest[pair[0]]}", f"{pair[1]}#{digest[pair[1]]}")
+    def key(job):
+        (a, b), reverse = job
+        if reverse:
+            return (f"{b}#{digest[b]}#reverse", f"{a}#{digest[a]}")
+        return (f"{a}#{digest[a]}", f"{b}#{digest[b]}")
 
+    jobs = [(p, False) for p in pairs] + ([(p, True) for p in pairs] if both_ways else [])
     with MatchCache(cache_dir, matcher.config_key()) as cache:
-        todo = [p for p in pairs if key(p) not in cache]
-        if len(todo) < len(pairs):
-            log.info("match cache: %d of %d pairs already matched", len(pairs) - len(todo), len(pairs))
+        todo = [j for j in jobs if key(j) not in cache]
+        if len(todo) < len(jobs):
+            log.info("match cache: %d of %d pairs already matched", len(jobs) - len(todo), len(jobs))
         batch = max(1, int(getattr(matcher, "batch_size", 1) or 1))
         with tqdm(total=len(todo), desc=f"matching ({matcher.name})", unit="pair",
                   disable=not progress) as bar:
             for k in range(0, len(todo), batch):
                 chunk = todo[k:k + batch]
-                outs = matcher.match_batch([(image(a), image(b)) for a, b in chunk])
-                for pair, m in zip(chunk, outs):
-                    cache.put(key(pair), m)
+                inputs = [(image(b), image(a)) if rev else (image(a), image(b)) for (a, b), rev in chunk]
+                for job, m in zip(chunk, matcher.match_batch(inputs)):
+                    cache.put(key(job), m)
                 bar.update(len(chunk))
-        for pair in pairs:
-            results[pair] = cache.get(key(pair))
-    return results, matcher.name
+        forward = {p: cache.get(key((p, False))) for p in pairs}
+        backward = {p: cache.get(key((p, True))) for p in pairs} if both_ways else {}
+    return forward, backward, matcher.name
+
+
+def filter_matches(cfg: DictConfig, images: ImageSet, forward: dict, backward: dict):
+    """Apply `cfg.filters` to every pair; returns the kept matches and removed counts per filter."""
+    from .filters import apply_filters
+
+    f = cfg.filters
+    need_images = bool(f.background.enabled)
+    cache: dict[str, np.ndarray] = {}
+
+    def image(name):
+        if not need_images:
+            return None
+        if name not in cache:
+            if len(cache) > 64:
+                cache.pop(next(iter(cache)))
+            cache[name] = load_image(images.paths[name])
+        return cache[name]
+
+    kept, totals = {}, {}
+    for (a, b), m in forward.items():
+        kept[(a, b)], removed = apply_filters(f, m, image(a), image(b), backward.get((a, b)))
+        for k, v in removed.items():
+            totals[k] = totals.get(k, 0) + v
+    return kept, totals
 
 
 def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
@@ -299,16 +331,19 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
             pairs = selector(images.names, lambda n: load_image(images.paths[n]))
         summary["pairs"] = len(pairs)
         with stages.stage("matching"):
-            raw, matcher_name = match_pairs(cfg, images, pairs, out, progress)
+            raw, backward, matcher_name = match_pairs(cfg, images, pairs, out, progress,
+                                                      both_ways=bool(cfg.filters.mutual))
+        with stages.stage("filtering"):
+            filtered, removed = filter_matches(cfg, images, raw, backward)
         with stages.stage("quantization"):
             r = cfg.quantization.r
             q = {p: quantize_matches(m, r, size0=images.sizes[p[0]], size1=images.sizes[p[1]])
-                 for p, m in raw.items()}
+                 for p, m in filtered.items()}
             keypoints, index_matches = build_keypoints(q, r)
         n_raw = int(sum(len(m) for m in raw.values()))
         n_q = int(sum(len(m) for m in index_matches.values()))
         kp_counts = [len(keypoints.get(n, ())) for n in images.names]
-        summary["matches"] = {"raw": n_raw, "quantized": n_q, "quantization_r": r,
+        summary["matches"] = {"raw": n_raw, "removed_by_filter": removed, "quantized": n_q, "quantization_r": r,
                               "mean_keypoints_per_image": float(np.mean(kp_counts))}
         with stages.stage("database"):
             colmap.write_database(
@@ -346,7 +381,7 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
         raise SfMError(f"no model could be built from {len(images.names)} images: {why} "
                        f"(mapping.min_num_matches={cfg.mapping.min_num_matches}, "
                        f"verification.ransac_max_error={cfg.verification.ransac_max_error})")
-    ranked = sorted(models.values(), key=lambda m: (-m.num_reg_images(), -m.num_points3D()))
+    ranked = sorted(models.values(), key=_model_rank)
     coarse = ranked[0]
     _replace_model(coarse, out / "coarse")
     shutil.rmtree(out / "coarse_models", ignore_errors=True)
@@ -372,6 +407,14 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
         summary["ground_truth"] = gt
     _atomic_write_json(out / "summary.json", summary)
     return summary
+
+
+def _model_rank(rec):
+    """Largest first: most registered images, then most points — but a model whose images share
+    fewer than 10 observations each (e.g. 7 images on 1 point) is degenerate and ranks last."""
+    n = rec.num_reg_images()
+    degenerate = rec.compute_num_observations() < 10 * n
+    return (degenerate, -n, -rec.num_points3D())
 
 
 def focal_warnings(rec, plausible_ratio) -> list[str]:
