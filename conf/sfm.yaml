@@ -13,6 +13,7 @@ verbose: false          # COLMAP's own log
 
 quantization:
   r: 8                  # grid cell in pixels: round(x / r) * r; 0 = raw sub-pixel keypoints
+  detector_r: 0         # the same for detector-based matchers (aliked/disk_lightglue): their keypoints repeat
 
 filters:                # between matching and quantization; counts removed go to summary.json
   min_score: 0.0        # extra confidence threshold on the matcher's scores

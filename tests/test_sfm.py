@@ -164,3 +164,11 @@ def test_filters_run_in_the_pipeline(textured_scene, tmp_path, caplog):
     with caplog.at_level(logging.INFO, logger="dfsfm"):
         run_sfm(cfg, progress=False)
     assert "12 of 12 pairs already matched" in caplog.text  # forward and reverse matchings cached
+
+
+def test_sift_baseline_in_the_same_pipeline(textured_scene, tmp_path):
+    summary = run_sfm(sfm_config(images=str(textured_scene), output=str(tmp_path / "sift"), matcher="sift"),
+                      progress=False)
+    assert summary["matcher"] == "sift"
+    assert summary["coarse"]["registered_images"] == 8
+    assert summary["ground_truth"]["max_rotation_error_deg"] < 2.0

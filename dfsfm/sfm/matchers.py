@@ -92,6 +92,7 @@ class PairMatcher:
 
     name: str = "matcher"
     resize_multiple: int | None = None  # network input sides must be multiples of this
+    detector_based: bool = False  # keypoints repeat across views already (no quantization needed)
 
     def __init__(self, *, name: str | None, device: str, resize_max: int | None, min_score: float,
                  batch_size: int, weight_files: Iterable[Path | bytes] = (), **options: Any):
@@ -420,6 +421,7 @@ class _LightGlueMatcher(PairMatcher):
     """
 
     features: str  # LightGlue feature type, selects its weight file
+    detector_based = True
 
     def _init_lightglue(self, depth_confidence: float, width_confidence: float) -> None:
         import kornia.feature as KF

@@ -190,9 +190,10 @@ def build_cameras(cfg: DictConfig, images: ImageSet):
 
 # ---- the task ------------------------------------------------------------------------------------
 def validate_config(cfg: DictConfig) -> None:
-    r = cfg.quantization.r
-    if not isinstance(r, (int, float)) or r < 0:
-        raise SfMError(f"quantization.r={r!r} must be a number >= 0 (0 disables quantization)")
+    for key in ("r", "detector_r"):
+        r = cfg.quantization[key]
+        if not isinstance(r, (int, float)) or r < 0:
+            raise SfMError(f"quantization.{key}={r!r} must be a number >= 0 (0 disables quantization)")
     if cfg.refine.iterations != 0:
         raise SfMError(f"refine.iterations={cfg.refine.iterations}: only 0 (coarse model) is available")
     if cfg.mapping.mapper not in ("incremental", "global"):
@@ -266,7 +267,7 @@ def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]],
                 bar.update(len(chunk))
         forward = {p: cache.get(key((p, False))) for p in pairs}
         backward = {p: cache.get(key((p, True))) for p in pairs} if both_ways else {}
-    return forward, backward, matcher.name
+    return forward, backward, matcher
 
 
 def filter_matches(cfg: DictConfig, images: ImageSet, forward: dict, backward: dict):
@@ -331,12 +332,14 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
             pairs = selector(images.names, lambda n: load_image(images.paths[n]))
         summary["pairs"] = len(pairs)
         with stages.stage("matching"):
-            raw, backward, matcher_name = match_pairs(cfg, images, pairs, out, progress,
-                                                      both_ways=bool(cfg.filters.mutual))
+            raw, backward, matcher = match_pairs(cfg, images, pairs, out, progress,
+                                                 both_ways=bool(cfg.filters.mutual))
+            matcher_name = matcher.name
         with stages.stage("filtering"):
             filtered, removed = filter_matches(cfg, images, raw, backward)
         with stages.stage("quantization"):
-            r = cfg.quantization.r
+            # detector keypoints already repeat across views: they get their own cell (default 0)
+            r = cfg.quantization.detector_r if matcher.detector_based else cfg.quantization.r
             q = {p: quantize_matches(m, r, size0=images.sizes[p[0]], size1=images.sizes[p[1]])
                  for p, m in filtered.items()}
             keypoints, index_matches = build_keypoints(q, r)
