@@ -82,7 +82,7 @@ def test_megadepth_layout_reads_back(scenes):
     for k, view in enumerate(scene.views):
         assert (md / info["image_paths"][k]).is_file()
         np.testing.assert_allclose(info["poses"][k], view.cam_from_world.matrix(), atol=1e-12)
-        np.testing.assert_allclose(info["intrinsics"][k], view.K)
+        np.testing.assert_allclose(info["intrinsics"][k], view.K + np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]]))
         np.testing.assert_array_equal(read_depth_h5(md / info["depth_paths"][k]), _depth(root, view))
     pairs = info["pair_infos"]
     assert pairs.shape[1] == 3 and all(0 < p[1] <= 1 for p in pairs)

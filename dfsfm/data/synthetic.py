@@ -21,7 +21,8 @@ Outputs of `generate(cfg)` in `cfg.out`:
     ``depths/<stem>.h5`` (dataset ``depth``);
 (b) MegaDepth-style training layout under ``megadepth/``: ``<name>/images/``, ``<name>/depths/``
     (``.h5``), ``<name>/sparse/`` (COLMAP model whose 3D points give per-image visibility) and
-    ``scene_info/<name>.npz`` in the LoFTR format (paths relative to ``megadepth/``);
+    ``scene_info/<name>.npz`` in the LoFTR format (paths relative to ``megadepth/``; intrinsics in
+    COLMAP's pixel convention, like MegaDepth's);
 (c) ``gt_points.ply``: a dense ground-truth cloud sampled on the visible surfaces.
 A ``scene.json`` manifest records the configuration; the folder is written atomically.
 
@@ -54,7 +55,7 @@ PHOTO_TEXTURES = ("astronaut.png", "coffee.png", "chelsea.png", "rocket.jpg", "b
                   "gravel.png", "grass.png", "motorcycle_left.png", "hubble_deep_field.jpg",
                   "retina.jpg", "coins.png", "camera.png", "moon.png", "color.png", "ihc.png")
 MANIFEST = "scene.json"
-GENERATOR_VERSION = 2  # bump when the same configuration renders differently
+GENERATOR_VERSION = 3  # bump when the same configuration renders differently
 
 
 @dataclass
@@ -806,6 +807,8 @@ def _write_megadepth(root: Path, name: str, scene: SceneModel, names, images, de
     model, vis = sparse_model(scene.camera, scene.poses, depths, images, names, step=step, rng=rng)
     write_model(model, md / name / "sparse")
     K = np.asarray(scene.camera.K())
+    K_colmap = K.copy()  # scene_info intrinsics use COLMAP's pixel centre (0.5), as MegaDepth's do
+    K_colmap[:2, 2] += 0.5
     id_to_2d = []
     for i in range(len(names)):
         im = model.images[i + 1]
@@ -815,7 +818,7 @@ def _write_megadepth(root: Path, name: str, scene: SceneModel, names, images, de
     np.savez(md / "scene_info" / f"{name}.npz",
              image_paths=_obj_array([f"{name}/images/{nm}" for nm in names]),
              depth_paths=_obj_array([f"{name}/depths/{Path(nm).stem}.h5" for nm in names]),
-             intrinsics=_obj_array([K.copy() for _ in names]),
+             intrinsics=_obj_array([K_colmap.copy() for _ in names]),
              poses=_obj_array([p.matrix() for p in scene.poses]),
              pair_infos=infos,
              points3D_id_to_2D=_obj_array(id_to_2d))
