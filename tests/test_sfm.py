@@ -135,7 +135,8 @@ def test_unrelated_images_explain_the_failure(tmp_path):
     ({"mapping.mapper": "magic"}, "mapping.mapper='magic'"),
     ({"images": "/nonexistent/folder"}, "no such folder"),
 ])
-def test_bad_config_values(tmp_path, override, message):
+def test_bad_config_values(tmp_path, textured_scene, override, message):
+    override = {"images": str(textured_scene), **override}
     with pytest.raises(SfMError, match=message.replace(".", r"\.").replace("(", r"\(")):
         run_sfm(sfm_config(output=str(tmp_path / "o"), **override), progress=False)
 

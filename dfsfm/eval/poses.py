@@ -34,8 +34,13 @@ def pairwise_pose_errors(gt: dict[str, Pose], est: dict[str, Pose]) -> dict[str,
 
 
 def pose_auc(errors: np.ndarray, thresholds=(1, 3, 5, 10, 20)) -> dict[float, float]:
-    """Area under the recall-vs-error curve up to each threshold, normalised, in percent."""
-    errors = np.sort(np.asarray(errors, dtype=np.float64))
+    """Area under the recall-vs-error curve up to each threshold, normalised, in percent.
+
+    `errors: (P,)` degrees; inf (and NaN, e.g. from a degenerate pose) counts as infinitely wrong.
+    Returns `{threshold: AUC in [0, 100]}`; no pairs gives 0.
+    """
+    errors = np.asarray(errors, dtype=np.float64).ravel()
+    errors = np.sort(np.where(np.isnan(errors), np.inf, errors))
     n = len(errors)
     if n == 0:
         return {t: 0.0 for t in thresholds}
@@ -49,3 +54,11 @@ def pose_auc(errors: np.ndarray, thresholds=(1, 3, 5, 10, 20)) -> dict[float, fl
         r = np.concatenate([recall[:last], [recall[last - 1]]])
         out[t] = float(np.trapezoid(r, x=e) / t * 100)
     return out
+
+
+def registration_rate(gt_names, est: dict) -> float:
+    """Percentage of the ground-truth images `gt_names` that `est` (name -> Pose) registered."""
+    gt_names = list(gt_names)
+    if not gt_names:
+        raise ValueError("registration_rate: no ground-truth images")
+    return 100.0 * sum(n in est for n in gt_names) / len(gt_names)

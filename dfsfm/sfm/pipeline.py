@@ -139,7 +139,8 @@ def make_demo_scene(cfg: DictConfig, progress: bool = True) -> Path:
 
     demo = OmegaConf.to_container(cfg.demo, resolve=True)
     out = Path(demo.pop("out"))
-    return generate(SyntheticConfig(out=str(out), **demo), progress=progress)
+    # the demo folder belongs to dfsfm: a changed demo configuration replaces it
+    return generate(SyntheticConfig(out=str(out), overwrite=True, **demo), progress=progress)
 
 
 # ---- cameras -------------------------------------------------------------------------------------

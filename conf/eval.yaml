@@ -1,0 +1,30 @@
+# python eval.py [dataset=NAME] [methods=NAME] [experiment=NAME] [sfm overrides] ; -m for sweeps
+# Runs run_sfm on every scene / bag of a benchmark for every method and reports pose AUC,
+# registration, triangulation accuracy / completeness and run times (see dfsfm/eval/benchmark.py).
+# Every sfm option (conf/sfm.yaml: matcher=, quantization.r=, camera.*, ...) applies to all methods;
+# a method's own overrides (conf/eval/methods/) win for the keys they set.
+defaults:
+  - sfm                    # the SfM options of every run
+  - dataset: synthetic     # conf/eval/dataset/ (found through hydra.searchpath below)
+  - methods: default       # conf/eval/methods/: named override sets, one table row each
+  - _self_
+  - optional experiment: null   # conf/experiment/ (e.g. experiment=ablation_quantization)
+
+output: outputs/eval/${dataset.name}   # report folder (in a multirun: each job's own folder)
+
+benchmark:
+  runs_dir: outputs/eval/runs   # SfM runs, shared by reports and sweep jobs: <dataset>/<scene>/<bag>/<method>-<key>/
+  auc_thresholds: [1, 3, 5, 10, 20]   # degrees
+  only: null                    # a scene / bag id (or list) to run alone, e.g. to split scenes over launcher jobs
+  plots: true                   # auc_vs_threshold.png (matplotlib, Agg backend)
+
+hydra:
+  searchpath:
+    - file://${dfsfm_conf_dir:}/eval    # conf/eval/{dataset,methods} as groups dataset=, methods=
+  run:
+    dir: ${output}
+  sweep:
+    dir: ${output}/multirun
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

@@ -1,0 +1,192 @@
+"""Benchmark tables (Markdown, CSV), plots and the console table.
+
+Rows are the per-unit metric dicts of `dfsfm.eval.benchmark.unit_metrics` (plus `method`, `id`);
+`summarize` averages them per method: every unit counts equally, a failed run counts with AUC 0,
+registration 0 and (where measured) triangulation 0.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger("dfsfm")
+
+
+def summarize(rows: list[dict], methods: list[str]) -> dict:
+    """`{method: {"units", "failed", "registration_rate", "auc": {t: mean}, "accuracy": {τ: mean},
+    "completeness": {τ: mean}, "seconds": {stage: mean}, "seconds_total"}}`."""
+    out = {}
+    for m in methods:
+        rs = [r for r in rows if r["method"] == m]
+        if not rs:
+            continue
+        s = {"units": len(rs), "failed": sum(r["status"] != "ok" for r in rs),
+             "registration_rate": float(np.mean([r["registration_rate"] for r in rs])),
+             "auc": {t: float(np.mean([r["auc"][t] for r in rs])) for t in rs[0]["auc"]},
+             "points": float(np.mean([r["points"] for r in rs]))}
+        tri = [r["triangulation"] for r in rs if "triangulation" in r]
+        if tri:
+            labels = tri[0]["thresholds"]
+            for kind in ("accuracy", "completeness"):
+                s[kind] = {t: float(np.mean([x[kind][t] for x in tri if t in x[kind]])) for t in labels}
+            s["triangulation_relative"] = tri[0]["relative"]
+        stages = sorted({k for r in rs for k in r["seconds"]})
+        s["seconds"] = {k: float(np.mean([r["seconds"].get(k, 0.0) for r in rs])) for k in stages}
+        s["seconds_total"] = float(np.mean([r["seconds_total"] for r in rs]))
+        out[m] = s
+    return out
+
+
+def _tau_label(t: str, relative: bool) -> str:
+    v = float(t)
+    if relative:
+        return f"{v * 100:g}%"
+    return f"{v * 100:g}cm" if v < 1 else f"{v:g}m"
+
+
+def summary_table(results: dict) -> list[list[str]]:
+    """Header + one row per method of the mean metrics."""
+    summ = results["summary"]
+    if not summ:
+        return [["method"]]
+    first = next(iter(summ.values()))
+    aucs = list(first["auc"])
+    header = ["method", "units", "failed", "reg. %"] + [f"AUC@{float(t):g}°" for t in aucs]
+    tri_labels = list(first.get("accuracy", {}))
+    rel = first.get("triangulation_relative", False)
+    header += [f"acc@{_tau_label(t, rel)}" for t in tri_labels]
+    header += [f"comp@{_tau_label(t, rel)}" for t in tri_labels]
+    header += ["points", "time s"]
+    table = [header]
+    for m, s in summ.items():
+        row = [m, str(s["units"]), str(s["failed"]), f"{s['registration_rate']:.1f}"]
+        row += [f"{s['auc'][t]:.1f}" for t in aucs]
+        row += [f"{s.get('accuracy', {}).get(t, float('nan')):.1f}" for t in tri_labels]
+        row += [f"{s.get('completeness', {}).get(t, float('nan')):.2f}" for t in tri_labels]
+        row += [f"{s['points']:.0f}", f"{s['seconds_total']:.1f}"]
+        table.append(row)
+    return table
+
+
+def per_unit_table(results: dict) -> list[list[str]]:
+    rows = results["units"]
+    if not rows:
+        return [["scene"]]
+    aucs = list(rows[0]["auc"])
+    header = ["scene", "method", "reg."] + [f"AUC@{float(t):g}°" for t in aucs] + ["points", "time s", "status"]
+    table = [header]
+    for r in sorted(rows, key=lambda r: (r["id"], list(results["summary"]).index(r["method"]))):
+        table.append([r["id"], r["method"], f"{r['registered']}/{r['images']}"]
+                     + [f"{r['auc'][t]:.1f}" for t in aucs]
+                     + [str(r["points"]), f"{r['seconds_total']:.1f}",
+                        r["status"] + (" (cached)" if r["cached"] else "")])
+    return table
+
+
+def markdown(table: list[list[str]]) -> str:
+    head, *body = table
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" if i == 0 else "---:" for i in range(len(head))) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in body]
+    return "\n".join(lines)
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _csv(table: list[list[str]]) -> str:
+    buf = io.StringIO()
+    csv.writer(buf).writerows(table)
+    return buf.getvalue()
+
+
+def per_unit_csv(results: dict) -> str:
+    """One row per (method, unit) with every scalar metric and each stage's seconds."""
+    rows = results["units"]
+    stages = sorted({k for r in rows for k in r["seconds"]})
+    aucs = list(rows[0]["auc"]) if rows else []
+    tri = next((r["triangulation"]["thresholds"] for r in rows if "triangulation" in r), [])
+    header = (["method", "scene", "bag", "images", "registered", "registration_rate", "status"]
+              + [f"auc@{t}" for t in aucs] + [f"accuracy@{t}" for t in tri] + [f"completeness@{t}" for t in tri]
+              + ["points", "seconds_total"] + [f"seconds_{s}" for s in stages] + ["run_dir"])
+    table = [header]
+    for r in rows:
+        t = r.get("triangulation", {})
+        table.append([r["method"], r["scene"], r["bag"] or "", r["images"], r["registered"],
+                      f"{r['registration_rate']:.2f}", r["status"]]
+                     + [f"{r['auc'][a]:.3f}" for a in aucs]
+                     + [f"{t['accuracy'][x]:.3f}" if t else "" for x in tri]
+                     + [f"{t['completeness'][x]:.3f}" if t else "" for x in tri]
+                     + [r["points"], f"{r['seconds_total']:.2f}"]
+                     + [f"{r['seconds'].get(s, 0.0):.2f}" for s in stages] + [r["run_dir"]])
+    return _csv([[str(c) for c in row] for row in table])
+
+
+def plot_auc_vs_threshold(results: dict, path: Path, max_threshold: float = 20.0) -> bool:
+    """Mean pose AUC over units against the threshold (1..max°), one curve per method; False when
+    matplotlib is not installed."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        log.warning("matplotlib is not installed: no plots (pip install matplotlib==3.11.2)")
+        return False
+    from .poses import pose_auc
+
+    ts = np.linspace(1.0, max_threshold, 39)
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    for m in results["summary"]:
+        curves = []
+        for r in results["units"]:
+            if r["method"] != m:
+                continue
+            e = np.array([np.inf if x is None else x for x in r["pair_errors_deg"]], dtype=np.float64)
+            curves.append(list(pose_auc(e, tuple(ts)).values()))
+        ax.plot(ts, np.mean(curves, axis=0), label=m, marker="o", markersize=2)
+    ax.set_xlabel("threshold (degrees)")
+    ax.set_ylabel("pose AUC (%)")
+    ax.set_ylim(0, 100)
+    ax.set_title(f"pose AUC vs threshold, {results['dataset']}")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    tmp = path.with_name(".tmp-" + path.name)
+    fig.savefig(tmp, format="png")
+    plt.close(fig)
+    os.replace(tmp, path)
+    return True
+
+
+def write_report(results: dict, folder: Path, plots: bool = True) -> dict[str, str]:
+    """Write summary.md, summary.csv, per_scene.csv, results.json (+ the plot) into `folder`."""
+    folder = Path(folder)
+    files = {}
+    summ, units = summary_table(results), per_unit_table(results)
+    md = (f"# {results['dataset']}\n\n" + markdown(summ) + "\n\n## per scene\n\n" + markdown(units) + "\n")
+    for name, text in (("summary.md", md), ("summary.csv", _csv(summ)), ("per_scene.csv", per_unit_csv(results))):
+        _atomic_text(folder / name, text)
+        files[name] = str(folder / name)
+    if plots and plot_auc_vs_threshold(results, folder / "auc_vs_threshold.png"):
+        files["auc_vs_threshold.png"] = str(folder / "auc_vs_threshold.png")
+    files["results.json"] = str(folder / "results.json")
+    _atomic_text(folder / "results.json", json.dumps({**results, "files": files}, indent=2))
+    return files
+
+
+def print_results(results: dict) -> None:
+    print(markdown(summary_table(results)))
+    print()
+    print(markdown(per_unit_table(results)))
+    print(f"\nreport: {results['report_dir']} (summary.md, summary.csv, per_scene.csv, "
+          f"{'auc_vs_threshold.png, ' if 'auc_vs_threshold.png' in results.get('files', {}) else ''}"
+          f"scenes/, results.json)")

@@ -1,0 +1,34 @@
+"""Benchmark: `python eval.py [dataset=NAME] [methods=NAME] [overrides]` (see conf/eval.yaml).
+
+With no arguments it runs the embedded default (two small synthetic scenes, generated once) and
+prints the table. `python eval.py -m quantization.r=8,4` sweeps (Hydra multirun).
+"""
+
+import logging
+import sys
+
+import hydra
+from omegaconf import DictConfig
+
+from dfsfm.eval.benchmark import EvalError, evaluate, register_resolvers
+from dfsfm.eval.datasets import DatasetError
+from dfsfm.eval.report import print_results
+
+log = logging.getLogger("dfsfm")
+
+register_resolvers()  # conf/eval.yaml's hydra.searchpath uses ${dfsfm_conf_dir:}
+
+
+@hydra.main(version_base="1.3", config_path="conf", config_name="eval")
+def main(cfg: DictConfig) -> None:
+    register_resolvers()  # again inside launcher worker processes
+    try:
+        results = evaluate(cfg)
+    except (EvalError, DatasetError) as e:
+        log.error("%s", e)
+        sys.exit(1)
+    print_results(results)
+
+
+if __name__ == "__main__":
+    main()

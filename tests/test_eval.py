@@ -1,0 +1,137 @@
+"""The benchmark task `evaluate(cfg)` and `eval.py` end to end on a tiny synthetic scene."""
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from dfsfm.eval.benchmark import EvalError, evaluate, method_config, register_resolvers
+from dfsfm.eval.datasets import DatasetError
+
+ROOT = Path(__file__).resolve().parents[1]
+# 5 views at 320x240: small enough for 2 cores; r=4 because 8 px cells are too coarse at this size.
+TINY = ["dataset.scenes.textured.num_views=5", "dataset.scenes.textured.width=320",
+        "dataset.scenes.textured.height=240", "~dataset.scenes.texture_poor", "quantization.r=4"]
+
+
+def eval_config(overrides):
+    register_resolvers()
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        return compose(config_name="eval", overrides=list(overrides))
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    base = tmp_path_factory.mktemp("eval")
+    overrides = TINY + [f"dataset.cache_dir={base}/scenes", f"benchmark.runs_dir={base}/runs",
+                        f"output={base}/report"]
+    results = evaluate(eval_config(overrides), progress=False)
+    return base, overrides, results
+
+
+def test_evaluate_tiny_synthetic(tiny):
+    base, _, results = tiny
+    (row,) = results["units"]
+    assert row["method"] == "dfsfm_coarse" and row["id"] == "textured" and row["status"] == "ok"
+    assert row["registered"] >= 3 and row["points"] > 20
+    auc = row["auc"]
+    assert list(auc) == ["1.0", "3.0", "5.0", "10.0", "20.0"]
+    assert 0 < auc["20.0"] <= 100 and auc["1.0"] <= auc["5.0"] <= auc["20.0"]
+    # unregistered images cap the AUC at the share of pairs between registered images
+    n, r = row["images"], row["registered"]
+    assert auc["20.0"] <= 100 * (r * (r - 1)) / (n * (n - 1)) + 1e-9
+    tri = row["triangulation"]
+    assert tri["relative"] and tri["scale"] > 1.0  # fractions of the GT cloud's extent, in metres
+    assert 0 < tri["accuracy"]["0.01"] <= 100 and 0 < tri["completeness"]["0.01"] <= 100
+    assert tri["accuracy"]["0.002"] <= tri["accuracy"]["0.005"] <= tri["accuracy"]["0.01"]
+    assert row["seconds"]["matching"] > 0 and row["seconds_total"] >= row["seconds"]["matching"]
+    report = base / "report"
+    scene = json.loads((report / "scenes" / "dfsfm_coarse" / "textured.json").read_text())
+    assert scene["auc"] == auc and scene["run_dir"] == row["run_dir"]
+    md = (report / "summary.md").read_text()
+    assert "| dfsfm_coarse | 1 | 0 |" in md and "AUC@5°" in md and "acc@0.5%" in md
+    rows = list(csv.reader((report / "per_scene.csv").open()))
+    assert rows[0][:3] == ["method", "scene", "bag"] and len(rows) == 2
+    assert (report / "summary.csv").is_file() and (report / "auc_vs_threshold.png").stat().st_size > 1000
+    assert json.loads((report / "results.json").read_text())["summary"]["dfsfm_coarse"]["units"] == 1
+
+
+def test_rerun_reuses_finished_runs_and_config_changes_rerun(tiny, tmp_path):
+    base, overrides, first = tiny
+    again = evaluate(eval_config(overrides + [f"output={tmp_path}/r2"]), progress=False)
+    (row,) = again["units"]
+    assert row["cached"] and row["run_dir"] == first["units"][0]["run_dir"]
+    assert row["auc"] == first["units"][0]["auc"]
+    other = eval_config(overrides + ["verification.min_num_inliers=16"])
+    from dfsfm.eval.benchmark import run_key
+    from dfsfm.eval.datasets import load_units
+    (unit,) = load_units(other.dataset, progress=False)
+    assert run_key(method_config(other, ["refine.iterations=0"]), unit)[:12] not in row["run_dir"]
+    assert run_key(method_config(eval_config(overrides), ["refine.iterations=0"]), unit)[:12] in row["run_dir"]
+    with pytest.raises(EvalError, match="benchmark.only: 'kitchen' is not a scene or bag"):
+        evaluate(eval_config(overrides + ["benchmark.only=kitchen"]), progress=False)
+
+
+def test_method_overrides():
+    cfg = eval_config([])
+    sift = method_config(cfg, ["matcher=sift", "quantization.r=2"])
+    assert sift.matcher.name == "sift" and sift.quantization.r == 2 and cfg.matcher.name == "xfeat_star"
+    with pytest.raises(EvalError, match="no option 'quantisation.r'"):
+        method_config(cfg, ["quantisation.r=2"], method="typo")
+    with pytest.raises(EvalError, match="matcher=nope.*choices"):
+        method_config(cfg, ["matcher=nope"])
+    with pytest.raises(EvalError, match=r"methods.bad: refine.iterations=3"):
+        evaluate(eval_config(["methods=baselines", "+methods.bad=['refine.iterations=3']"]), progress=False)
+
+
+def test_experiment_configs_compose():
+    exp = eval_config(["experiment=ablation_quantization"])
+    assert exp.dataset.name == "eth3d" and list(exp.methods) == ["r8", "r4", "r2"]
+    assert [method_config(exp, v).quantization.r for v in exp.methods.values()] == [8, 4, 2]
+    assert eval_config(["experiment=ablation_quantization", "dataset=synthetic"]).dataset.name == "synthetic"
+    coarse = eval_config(["experiment=ablation_coarse_only"])
+    assert list(coarse.methods) == ["no_refine"]
+    assert list(eval_config(["experiment=baselines"]).methods) == ["sift", "aliked_lightglue", "dfsfm_coarse"]
+    for name in ("scene_folder", "texture_poor", "eth3d", "imc", "synthetic"):
+        assert eval_config([f"dataset={name}"]).dataset.name == name
+
+
+def test_bad_dataset_inputs(tmp_path):
+    with pytest.raises(DatasetError, match="dataset.root is not set"):
+        evaluate(eval_config(["dataset=eth3d"]), progress=False)
+    with pytest.raises(DatasetError, match=f"dataset.root={tmp_path}/none: no such folder"):
+        evaluate(eval_config(["dataset=scene_folder", f"dataset.root={tmp_path}/none"]), progress=False)
+
+
+def run_cli(*args, cwd=ROOT):
+    return subprocess.run([sys.executable, str(ROOT / "eval.py"), *args], capture_output=True, text=True, cwd=cwd)
+
+
+def test_cli_errors_exit_nonzero(tmp_path):
+    res = run_cli("dataset=nope", f"output={tmp_path}/o")
+    assert res.returncode != 0 and "nope" in res.stderr
+    res = run_cli("dataset=scene_folder", f"dataset.root={tmp_path}/missing", f"output={tmp_path}/o",
+                  cwd=tmp_path)  # groups are found from any working directory
+    assert res.returncode == 1 and f"dataset.root={tmp_path}/missing: no such folder" in res.stdout + res.stderr
+
+
+def test_multirun_two_values(tiny, tmp_path):
+    base, _, _ = tiny
+    scene = base / "scenes" / "textured"
+    res = run_cli("-m", "quantization.r=8,4", "refine.iterations=0", "dataset=scene_folder",
+                  f"dataset.root={scene}", f"benchmark.runs_dir={tmp_path}/runs", f"output={tmp_path}/out",
+                  "benchmark.plots=false")
+    assert res.returncode == 0, res.stderr[-3000:]
+    rs = []
+    for job in ("0", "1"):
+        results = json.loads((tmp_path / "out" / "multirun" / job / "results.json").read_text())
+        (row,) = results["units"]
+        summary = json.loads((Path(row["run_dir"]) / "summary.json").read_text())
+        rs.append(summary["matches"]["quantization_r"])
+        assert "| dfsfm_coarse |" in (tmp_path / "out" / "multirun" / job / "summary.md").read_text()
+    assert rs == [8, 4]
+    assert "| dfsfm_coarse |" in res.stdout
