@@ -1,0 +1,9 @@
+_target_: lightning.Trainer
+accelerator: cpu
+devices: 1
+max_steps: 2000
+val_check_interval: 200
+check_val_every_n_epoch: null
+log_every_n_steps: 10
+gradient_clip_val: 1.0
+deterministic: false

@@ -1,0 +1,11 @@
+_target_: lightning.Trainer
+accelerator: gpu
+devices: -1
+strategy: ddp
+precision: 16-mixed
+max_steps: 50000
+val_check_interval: 1000
+check_val_every_n_epoch: null
+log_every_n_steps: 50
+gradient_clip_val: 1.0
+sync_batchnorm: true
