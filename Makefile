@@ -24,6 +24,7 @@ $(STAMP): requirements.txt requirements-dev.txt pyproject.toml
 
 demo: $(STAMP)
 	$(PY) sfm.py output=$(DEMO_OUT)
+	$(PY) eval.py
 
 test: $(STAMP)
 	$(PY) -m pytest -q

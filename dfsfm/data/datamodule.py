@@ -45,7 +45,8 @@ def synthetic_sources(root: str | Path, seeds: list[int], variants: list[str], *
     for texture in variants:
         for seed in seeds:
             out = Path(root) / f"{texture}_{seed}_{tag}"
-            generate(SyntheticConfig(out=str(out), seed=int(seed), texture=texture, ply=False, **scene),
+            generate(SyntheticConfig(out=str(out), seed=int(seed), texture=texture, ply=False, overwrite=True,
+                                     **scene),
                      progress=False)
             npz = next((out / "megadepth" / "scene_info").glob("*.npz"))
             infos.append(read_scene_info(npz, out / "megadepth"))

@@ -418,6 +418,7 @@ def synthetic_scenes(cfg: DictConfig, progress: bool = True) -> list[EvalUnit]:
     for name, opts in scenes.items():
         opts = OmegaConf.to_container(opts, resolve=True) if opts is not None else {}
         opts.setdefault("megadepth", False)
+        opts.setdefault("overwrite", True)  # the cache folder is dfsfm's: a changed scene replaces it
         try:
             sc = SyntheticConfig(out=str(cache / str(name)), **opts)
         except TypeError as e:
