@@ -211,7 +211,7 @@ def write_database(db_path: str | Path, cameras: dict[int, tuple[Camera, bool]],
 
 def verify_matches(db_path: str | Path, pairs: list[tuple[str, str]], ransac_max_error: float,
                    min_num_inliers: int = 15, min_inlier_ratio: float = 0.0,
-                   work_dir: str | Path | None = None) -> None:
+                   work_dir: str | Path | None = None, seed: int = 0) -> None:
     """Geometric verification (RANSAC on F / E / H) of the raw matches of `pairs` in the database."""
     work_dir = Path(work_dir or Path(db_path).parent)
     pairs_txt = work_dir / "pairs.txt"
@@ -220,6 +220,7 @@ def verify_matches(db_path: str | Path, pairs: list[tuple[str, str]], ransac_max
     opts.ransac.max_error = float(ransac_max_error)
     opts.min_num_inliers = int(min_num_inliers)
     opts.min_inlier_ratio = float(min_inlier_ratio)
+    opts.ransac.random_seed = int(seed)
     pycolmap.verify_matches(str(db_path), str(pairs_txt), options=opts)
 
 
@@ -310,6 +311,7 @@ def sift_database(db_path: str | Path, image_dir: str | Path, names: list[str], 
                               reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu)
     verif = pycolmap.TwoViewGeometryOptions()
     verif.ransac.max_error = float(ransac_max_error)
+    verif.ransac.random_seed = 0
     match = pycolmap.FeatureMatchingOptions()
     match.num_threads = int(num_threads)
     if sequential_overlap:

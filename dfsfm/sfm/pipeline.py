@@ -357,7 +357,7 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
         with stages.stage("verification"):
             colmap.verify_matches(db_path, pairs, cfg.verification.ransac_max_error,
                                   cfg.verification.min_num_inliers, cfg.verification.min_inlier_ratio,
-                                  work_dir=out)
+                                  work_dir=out, seed=cfg.seed)
     verified = colmap.verified_pair_counts(db_path)
     summary["verified_pairs"] = len(verified)
 
