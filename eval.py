@@ -2,6 +2,7 @@
 
 With no arguments it runs the embedded default (two small synthetic scenes, generated once) and
 prints the table. `python eval.py -m quantization.r=8,4` sweeps (Hydra multirun).
+`python eval.py task=tracks tracks.ckpt=PATH` evaluates a refiner checkpoint on synthetic track bags.
 """
 
 import logging
@@ -13,6 +14,7 @@ from omegaconf import DictConfig
 from dfsfm.eval.benchmark import EvalError, evaluate, register_resolvers
 from dfsfm.eval.datasets import DatasetError
 from dfsfm.eval.report import print_results
+from dfsfm.eval.tracks import TrackEvalError, evaluate_tracks, print_tracks
 
 log = logging.getLogger("dfsfm")
 
@@ -22,9 +24,15 @@ register_resolvers()  # conf/eval.yaml's hydra.searchpath uses ${dfsfm_conf_dir:
 @hydra.main(version_base="1.3", config_path="conf", config_name="eval")
 def main(cfg: DictConfig) -> None:
     register_resolvers()  # again inside launcher worker processes
+    if cfg.task not in ("sfm", "tracks"):
+        log.error("task=%s is not one of sfm, tracks", cfg.task)
+        sys.exit(1)
     try:
+        if cfg.task == "tracks":
+            print_tracks(evaluate_tracks(cfg))
+            return
         results = evaluate(cfg)
-    except (EvalError, DatasetError) as e:
+    except (EvalError, DatasetError, TrackEvalError) as e:
         log.error("%s", e)
         sys.exit(1)
     print_results(results)

@@ -10,6 +10,7 @@ defaults:
   - _self_
   - optional experiment: null   # conf/experiment/ (e.g. experiment=ablation_quantization)
 
+task: sfm                # sfm: the SfM benchmark; tracks: a refiner checkpoint on synthetic track bags
 output: outputs/eval/${dataset.name}   # report folder (in a multirun: each job's own folder)
 
 benchmark:
@@ -28,3 +29,19 @@ hydra:
     subdir: ${hydra.job.num}
   job:
     chdir: false
+
+tracks:                  # task=tracks
+  ckpt: null             # a checkpoint written by train.py
+  seeds: [300]           # synthetic scene seeds (never used in training: train uses 100.., val 200..)
+  variants: [textured, texture_poor]
+  seed: 0                # bag sampling and perturbation
+  bags_per_scene: 20
+  max_tracks: 256
+  perturbation: 7.0
+  max_edge: 840
+  root: outputs/eval_track_scenes
+  scene:
+    num_views: 10
+    width: 480
+    height: 360
+    orbit_arc_deg: 180.0

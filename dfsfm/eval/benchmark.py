@@ -47,7 +47,8 @@ log = logging.getLogger("dfsfm")
 
 CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 # Keys of the eval config that are not options of an SfM run (left out of the run's cache key).
-EVAL_ONLY_KEYS = ("dataset", "methods", "benchmark", "output", "images", "demo", "verbose", "num_threads")
+EVAL_ONLY_KEYS = ("dataset", "methods", "benchmark", "output", "images", "demo", "verbose", "num_threads",
+                  "task", "tracks")
 KEY_VERSION = 1  # bump when the way a run is made changes without a config change
 
 

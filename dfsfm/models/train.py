@@ -8,7 +8,7 @@ from pathlib import Path
 import lightning as L
 import torch
 from hydra.utils import instantiate
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 log = logging.getLogger("dfsfm")
 
@@ -20,6 +20,8 @@ def train(cfg: DictConfig) -> dict:
         torch.set_num_threads(int(cfg.num_threads))
     datamodule = instantiate(cfg.data)
     module = instantiate(cfg.model)
+    # the network's configuration travels in the checkpoint, so that it can be rebuilt from the file
+    module.hparams["net_config"] = OmegaConf.to_container(cfg.model.net, resolve=True)
     out = Path(str(cfg.output))
     callbacks = [instantiate(c) for c in cfg.callbacks.values()] if cfg.get("callbacks") else []
     logger = instantiate(cfg.logger) if cfg.get("logger") else False
