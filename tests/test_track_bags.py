@@ -106,3 +106,31 @@ def test_real_megadepth_sample_gives_tracks():
     s = ds.sample(0)
     assert max(s.images.shape[1:3]) == 840
     assert len(s.gt) > 50 and s.valid[:, 1].all()
+
+
+def test_raw_megadepth_v1_layout(synthetic, tmp_path):
+    """The synthetic scene rearranged into MegaDepth_v1 + MegaDepth_v1_SfM reads back with the same
+    cameras, and yields the same tracks as its scene_info."""
+    import shutil
+
+    from dfsfm.data.megadepth import read_megadepth_v1
+
+    cfg, root, info = synthetic
+    name = info.name
+    scene = tmp_path / "MegaDepth_v1" / name
+    (scene / "dense0").mkdir(parents=True)
+    shutil.copytree(root / "megadepth" / name / "images", scene / "dense0" / "imgs")
+    shutil.copytree(root / "megadepth" / name / "depths", scene / "dense0" / "depths")
+    sfm = tmp_path / "MegaDepth_v1_SfM" / name
+    shutil.copytree(root / "megadepth" / name / "sparse", sfm / "sparse" / "manhattan" / "0")
+    raw = read_megadepth_v1(scene, sfm)
+    assert len(raw.valid_indices) == 6
+    for k in range(6):
+        j = info.image_paths.index(f"{name}/images/{Path(raw.image_paths[k]).name}")
+        np.testing.assert_allclose(raw.K[k], info.K[j], atol=1e-9)
+        np.testing.assert_allclose(raw.poses[k], info.poses[j], atol=1e-9)
+    assert raw.pair_overlap and all(0 < v <= 1 for v in raw.pair_overlap.values())
+    ds = TrackBagDataset([raw], bags_per_scene=2, seed=0)
+    assert len(ds) > 0 and len(ds.sample(0).gt) > 0
+    with pytest.raises(TrackDataError, match="dense0"):
+        read_megadepth_v1(tmp_path, sfm)

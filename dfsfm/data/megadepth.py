@@ -311,3 +311,40 @@ class TrackBagDataset:
         return {"images": torch.from_numpy(b.images).permute(0, 3, 1, 2).float() / 255,
                 "gt": torch.from_numpy(b.gt), "coarse": torch.from_numpy(b.coarse),
                 "valid": torch.from_numpy(b.valid)}
+
+
+def read_megadepth_v1(scene_dir: str | Path, sfm_dir: str | Path, model: str = "sparse/manhattan/0") -> SceneInfo:
+    """A raw MegaDepth_v1 scene: ``<scene_dir>/dense0/imgs/*.jpg`` and ``dense0/depths/<stem>.h5``,
+    with the COLMAP model ``<sfm_dir>/<model>/`` (MegaDepth_v1_SfM) giving poses, intrinsics and the
+    3D points each image sees. Pair overlaps are the co-visibility ratio of each pair.
+    """
+    from ..sfm.colmap import read_model  # the one pycolmap adapter
+
+    scene_dir, sfm_dir = Path(scene_dir), Path(sfm_dir)
+    imgs, depths = scene_dir / "dense0" / "imgs", scene_dir / "dense0" / "depths"
+    for folder in (imgs, depths):
+        if not folder.is_dir():
+            raise TrackDataError(f"{folder}: missing (expected the MegaDepth_v1 dense0 layout)")
+    try:
+        rec = read_model(sfm_dir / model)
+    except FileNotFoundError as e:
+        raise TrackDataError(str(e)) from e
+    items = sorted(rec.images.items())
+    names = [im.name for _, im in items]
+    image_paths, depth_paths, K, poses, sets = [], [], [], [], []
+    for (iid, im) in items:
+        img = imgs / im.name
+        dep = depths / f"{Path(im.name).stem}.h5"
+        ok = img.is_file() and dep.is_file() and im.cam_from_world is not None
+        image_paths.append(str(img.relative_to(scene_dir)) if ok else None)
+        depth_paths.append(str(dep.relative_to(scene_dir)) if ok else None)
+        K.append(np.asarray(rec.cameras[im.camera_id].K(), np.float64) if ok else None)
+        poses.append(im.cam_from_world.matrix() if ok else None)
+        sets.append(frozenset(int(p) for p in im.point3D_ids if p >= 0))
+    overlap = {}
+    for a in range(len(names)):
+        for b in range(a + 1, len(names)):
+            v = covisibility(sets, [a, b])
+            if v > 0:
+                overlap[(a, b)] = v
+    return SceneInfo(scene_dir.name, scene_dir, image_paths, depth_paths, K, poses, overlap, sets)
