@@ -134,3 +134,20 @@ def test_raw_megadepth_v1_layout(synthetic, tmp_path):
     assert len(ds) > 0 and len(ds.sample(0).gt) > 0
     with pytest.raises(TrackDataError, match="dense0"):
         read_megadepth_v1(tmp_path, sfm)
+
+
+def test_depth_warped_covisibility_without_point_sets(synthetic):
+    import copy
+
+    from dfsfm.data.megadepth import estimate_overlaps_by_depth
+
+    _, _, info = synthetic
+    depth = estimate_overlaps_by_depth(info, pairs=[(0, 1), (0, 5)])
+    points = {p: covisibility(info.point_sets, list(p)) for p in [(0, 1), (0, 5)]}
+    assert depth[(0, 1)] > depth[(0, 5)] and points[(0, 1)] > points[(0, 5)]  # neighbours overlap more
+    bare = copy.deepcopy(info)
+    bare.point_sets = None
+    ds = TrackBagDataset([bare], bags_per_scene=3, seed=0)
+    assert len(ds) > 0 and len(ds.sample(0).gt) > 0
+    with pytest.raises(TrackDataError, match="covisibility=points"):
+        TrackBagDataset([copy.deepcopy(bare)], bags_per_scene=1, covisibility="points")

@@ -158,6 +158,40 @@ def depth_overlap(cam_a: Camera, pose_a: Pose, depth_a, cam_b: Camera, pose_b: P
     return float(ok.mean())
 
 
+def estimate_overlaps_by_depth(info: SceneInfo, pairs: list[tuple[int, int]] | None = None,
+                               max_edge: int = 320, step: int = 8) -> dict[tuple[int, int], float]:
+    """Pairwise co-visibility from depth maps, for scenes without per-image 3D point sets: the
+    smaller of the two directions of `depth_overlap`, on depth maps downsized to `max_edge`.
+    `pairs` defaults to the scene info's listed pairs, else all pairs of valid images; pairs with a
+    depth file missing on disk are left out."""
+    valid = [i for i in info.valid_indices if (info.root / info.depth_paths[i]).is_file()]
+    if pairs is None:
+        pairs = sorted(info.pair_overlap) or [(a, b) for k, a in enumerate(valid) for b in valid[k + 1:]]
+    valid = set(valid)
+    views = {}
+
+    def view(i):
+        if i not in views:
+            depth = read_depth_h5(info.root / info.depth_paths[i]).astype(np.float32)
+            h, w = depth.shape
+            s = min(1.0, max_edge / max(h, w))
+            cam = Camera.from_K(info.K[i], w, h)
+            if s < 1.0:
+                nw, nh = int(round(w * s)), int(round(h * s))
+                depth = cv2.resize(depth, (nw, nh), interpolation=cv2.INTER_NEAREST)
+                cam = cam.scale(nw / w, nh / h)
+            views[i] = (cam, Pose.from_matrix(info.poses[i]), depth)
+        return views[i]
+
+    out = {}
+    for a, b in pairs:
+        if a not in valid or b not in valid:
+            continue
+        va, vb = view(a), view(b)
+        out[(a, b)] = min(depth_overlap(*va, *vb, step=step), depth_overlap(*vb, *va, step=step))
+    return out
+
+
 # ---- ground-truth tracks -------------------------------------------------------------------------
 def resize_view(image: np.ndarray, depth: np.ndarray, K: np.ndarray, max_edge: int):
     """Resize an image (and its depth, nearest) to longest edge `max_edge` (never up); returns the new
@@ -245,11 +279,24 @@ class BagSample:
 
 class TrackBagDataset:
     """Track bags of one or more scenes, sampled once (seeded); each item is a `BagSample` as a dict
-    of torch tensors: images (V, 3, H, W) float [0, 1], gt/coarse (T, V, 2), valid (T, V)."""
+    of torch tensors: images (V, 3, H, W) float [0, 1], gt/coarse (T, V, 2), valid (T, V).
+
+    `covisibility`: `points` (the scenes' 3D point sets), `depth` (pairwise overlaps estimated by
+    warping depth maps; a bag's ratio is then its smallest pairwise overlap), or `auto` (points when
+    the scene has them, else depth)."""
 
     def __init__(self, scenes: list[SceneInfo], bags_per_scene: int, seed: int = 0, max_views: int = 6,
                  v_range=(0.02, 0.6), max_edge: int = 840, grid_step: int = 8, max_tracks: int = 256,
-                 perturbation: float = 7.0, max_depth_error: float = 0.005, max_cycle_error: float = 1.0):
+                 perturbation: float = 7.0, max_depth_error: float = 0.005, max_cycle_error: float = 1.0,
+                 covisibility: str = "auto"):
+        if covisibility not in ("auto", "points", "depth"):
+            raise TrackDataError(f"covisibility={covisibility!r} is not one of auto, points, depth")
+        for info in scenes:
+            if covisibility == "points" and info.point_sets is None:
+                raise TrackDataError(f"{info.name}: covisibility=points but the scene has no 3D point sets")
+            if covisibility == "depth" or (covisibility == "auto" and info.point_sets is None):
+                info.point_sets = None  # bags ranked by the depth-warped pairwise overlap
+                info.pair_overlap = estimate_overlaps_by_depth(info)
         self.scenes = scenes
         self.seed = seed
         self.opts = dict(max_edge=max_edge, grid_step=grid_step, max_tracks=max_tracks,
