@@ -17,3 +17,4 @@ max_views: 6
 max_edge: 840
 max_tracks: 128
 perturbation: 7.0
+covisibility: auto        # points (scene 3D points) | depth (warped depth maps) | auto

@@ -57,11 +57,11 @@ class TrackBagDataModule(L.LightningDataModule):
     def __init__(self, train=None, val=None, synthetic=None, bags_per_scene: int = 100,
                  val_bags_per_scene: int = 10, batch_size: int = 2, num_workers: int = 0, seed: int = 0,
                  max_views: int = 6, max_edge: int = 840, max_tracks: int = 256, grid_step: int = 8,
-                 perturbation: float = 7.0):
+                 perturbation: float = 7.0, covisibility: str = "auto"):
         super().__init__()
         self.spec = {"train": train, "val": val, "synthetic": synthetic}
         self.opts = dict(max_views=max_views, max_edge=max_edge, max_tracks=max_tracks,
-                         grid_step=grid_step, perturbation=perturbation)
+                         grid_step=grid_step, perturbation=perturbation, covisibility=covisibility)
         self.bags = {"train": bags_per_scene, "val": val_bags_per_scene}
         self.batch_size, self.num_workers, self.seed = batch_size, num_workers, seed
         self.datasets: dict[str, TrackBagDataset] = {}
