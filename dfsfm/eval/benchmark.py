@@ -40,6 +40,7 @@ import numpy as np
 import yaml
 from omegaconf import DictConfig, OmegaConf
 
+from ..data.files import file_sha1
 from ..sfm.pipeline import SfMError, run_sfm, validate_config
 from .datasets import DatasetError, EvalUnit, load_units, materialize
 
@@ -88,20 +89,12 @@ def method_config(cfg: DictConfig, overrides, conf_dir: Path = CONF_DIR, method:
     return out
 
 
-def _digest(path: Path) -> str:
-    h = hashlib.sha1()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def run_key(sfm_cfg: DictConfig, unit: EvalUnit) -> str:
     """Hash of the resolved sfm options of a run and of its images (names and contents)."""
     opts = OmegaConf.to_container(sfm_cfg, resolve=True)
     for k in EVAL_ONLY_KEYS:
         opts.pop(k, None)
-    images = [(n, _digest(unit.image_paths[n])) for n in unit.names]
+    images = [(n, file_sha1(unit.image_paths[n])) for n in unit.names]
     intr = None if unit.intrinsics is None else [np.round(unit.intrinsics[n], 9).tolist() for n in unit.names]
     blob = json.dumps({"v": KEY_VERSION, "sfm": opts, "images": images,
                        "intrinsics": intr if opts.get("camera", {}).get("known_intrinsics") else None},

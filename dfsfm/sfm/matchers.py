@@ -38,6 +38,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from dfsfm.data.files import file_sha1
 from dfsfm.data.images import resize_longest, to_original
 
 LOFTR_FRAME_OFFSET = 0.5  # reference-implementation frame (pixel centres at +0.5) -> project frame
@@ -586,8 +587,8 @@ def _digest(source: Path | bytes) -> str:
 
 
 @lru_cache(maxsize=32)
-def _file_sha1(path: str) -> str:
-    return hashlib.sha1(Path(path).read_bytes()).hexdigest()
+def _file_sha1(path: str) -> str:  # weight files: hashed once per process
+    return file_sha1(path)
 
 
 def _require_weights(weights: str | None, model: str) -> Path:

@@ -31,6 +31,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
+from ..data.files import file_sha1
 from ..data.images import ImageReadError, focal_px_from_exif, list_images, load_image, read_exif_focal
 from ..data.scene import SceneFormatError, read_scene
 from ..geometry import Camera
@@ -211,16 +212,6 @@ def _atomic_write_json(path: Path, data: dict) -> None:
     os.replace(tmp, path)
 
 
-def _file_digest(path: Path) -> str:
-    import hashlib
-
-    h = hashlib.sha1()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()[:16]
-
-
 def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]], out: Path,
                 progress: bool = True, both_ways: bool = False):
     """Run the matcher on every pair not in the cache.
@@ -244,7 +235,7 @@ def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]],
 
     # Cache entries are keyed by image content too: a rerun on edited or different images with the
     # same names never reuses stale matches. A reverse matching is stored under its own key.
-    digest = {n: _file_digest(images.paths[n]) for n in {x for p in pairs for x in p}}
+    digest = {n: file_sha1(images.paths[n])[:16] for n in {x for p in pairs for x in p}}
 
     def key(job):
         (a, b), reverse = job
