@@ -88,6 +88,16 @@ class ImageSet:
     sizes: dict[str, tuple[int, int]]  # name -> (W, H) of the upright image
     paths: dict[str, Path]
     intrinsics: dict[str, np.ndarray] | None = None  # from a scene folder's intrins/
+    cache_size: int = 64  # decoded images kept in memory by `load`
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    def load(self, name: str) -> np.ndarray:
+        """The decoded image (H, W, 3) uint8, from a small in-memory cache shared by the stages."""
+        if name not in self._cache:
+            if len(self._cache) >= self.cache_size:
+                self._cache.pop(next(iter(self._cache)))
+            self._cache[name] = load_image(self.paths[name])
+        return self._cache[name]
 
 
 def resolve_inputs(cfg: DictConfig, progress: bool = True) -> ImageSet:
@@ -224,14 +234,7 @@ def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]],
     matcher = instantiate(cfg.matcher)
     cache_dir = out / "cache"
     cache_dir.mkdir(parents=True, exist_ok=True)
-    loaded: dict[str, np.ndarray] = {}
-
-    def image(name):
-        if name not in loaded:
-            if len(loaded) > 64:
-                loaded.pop(next(iter(loaded)))
-            loaded[name] = load_image(images.paths[name])
-        return loaded[name]
+    image = images.load
 
     # Cache entries are keyed by image content too: a rerun on edited or different images with the
     # same names never reuses stale matches. A reverse matching is stored under its own key.
@@ -268,16 +271,9 @@ def filter_matches(cfg: DictConfig, images: ImageSet, forward: dict, backward: d
 
     f = cfg.filters
     need_images = bool(f.background.enabled)
-    cache: dict[str, np.ndarray] = {}
 
     def image(name):
-        if not need_images:
-            return None
-        if name not in cache:
-            if len(cache) > 64:
-                cache.pop(next(iter(cache)))
-            cache[name] = load_image(images.paths[name])
-        return cache[name]
+        return images.load(name) if need_images else None
 
     kept, totals = {}, {}
     for (a, b), m in forward.items():
@@ -321,7 +317,7 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
     else:
         with stages.stage("pairs"):
             selector = instantiate(cfg.pairs)
-            pairs = selector(images.names, lambda n: load_image(images.paths[n]))
+            pairs = selector(images.names, images.load)
         summary["pairs"] = len(pairs)
         with stages.stage("matching"):
             raw, backward, matcher = match_pairs(cfg, images, pairs, out, progress,
