@@ -26,7 +26,7 @@ import numpy as np
 
 from ..geometry import Camera, Pose
 from .images import load_image
-from .synthetic import bilinear, read_depth_h5
+from .synthetic import bilinear, depth_at, read_depth_h5
 
 # Low-quality MegaDepth scenes (DISK, Dusmanu et al.) and scenes overlapping the IMC test set,
 # excluded from training as in the paper (supplementary C.1).
@@ -207,20 +207,6 @@ def resize_view(image: np.ndarray, depth: np.ndarray, K: np.ndarray, max_edge: i
     return image, depth, cam
 
 
-def _depth_at(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Bilinear depth at `uv (N, 2)`, 0 where any of the four neighbours is invalid or outside."""
-    h, w = depth.shape
-    x0, y0 = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
-    inside = (x0 >= 0) & (y0 >= 0) & (x0 < w - 1) & (y0 < h - 1)
-    out = np.zeros(len(uv))
-    if inside.any():
-        xi, yi = x0[inside], y0[inside]
-        nb = np.stack([depth[yi, xi], depth[yi, xi + 1], depth[yi + 1, xi], depth[yi + 1, xi + 1]], -1)
-        val = bilinear(depth, uv[inside])
-        out[inside] = np.where((nb > 0).all(-1), val, 0.0)
-    return out
-
-
 def ground_truth_tracks(cams: list[Camera], poses: list[Pose], depths: list[np.ndarray], ref: int,
                         step: int = 8, max_depth_error: float = 0.005, max_cycle_error: float = 1.0,
                         margin: float = 8.0):
@@ -233,7 +219,7 @@ def ground_truth_tracks(cams: list[Camera], poses: list[Pose], depths: list[np.n
     cr, pr, dr = cams[ref], poses[ref], depths[ref]
     ys, xs = np.mgrid[margin:dr.shape[0] - margin:step, margin:dr.shape[1] - margin:step]
     xr = np.stack([xs.ravel(), ys.ravel()], -1).astype(np.float64)
-    zr = _depth_at(dr, xr)
+    zr = depth_at(dr, xr)
     xr, zr = xr[zr > 0], zr[zr > 0]
     world = pr.inv().transform(cr.unproject(xr, zr))
     V = len(cams)
@@ -246,7 +232,7 @@ def ground_truth_tracks(cams: list[Camera], poses: list[Pose], depths: list[np.n
         pq = poses[q].transform(world)
         x_proj, front = cams[q].project(pq)
         d_proj = pq[:, 2]
-        dq = _depth_at(depths[q], x_proj)
+        dq = depth_at(depths[q], x_proj)
         ok = front & (dq > 0) & cams[q].in_image(x_proj, margin=margin)
         e_d = np.full(len(xr), np.inf)
         e_d[ok] = np.abs(dq[ok] - d_proj[ok]) / dq[ok]

@@ -567,6 +567,20 @@ def bilinear(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return remap_points(img.astype(np.float32), xy[:, 0], xy[:, 1], cv2.BORDER_REPLICATE)
 
 
+def depth_at(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear depth at `uv (N, 2)`, 0 where any of the four neighbours is invalid or outside."""
+    h, w = depth.shape
+    x0, y0 = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+    inside = (x0 >= 0) & (y0 >= 0) & (x0 < w - 1) & (y0 < h - 1)
+    out = np.zeros(len(uv))
+    if inside.any():
+        xi, yi = x0[inside], y0[inside]
+        nb = np.stack([depth[yi, xi], depth[yi, xi + 1], depth[yi + 1, xi], depth[yi + 1, xi + 1]], -1)
+        val = bilinear(depth, uv[inside])
+        out[inside] = np.where((nb > 0).all(-1), val, 0.0)
+    return out
+
+
 def visibility(camera: Camera, poses: list[Pose], depths: list[np.ndarray], points: np.ndarray,
                rel_tol: float = 5e-3):
     """Per view: (visible (N,) bool, pixels (N, 2)) of world points, by depth test.
@@ -579,17 +593,9 @@ def visibility(camera: Camera, poses: list[Pose], depths: list[np.ndarray], poin
         pc = pose.transform(points)
         pix, front = camera.project(pc)
         inside = front & camera.in_image(pix, margin=1.0)
-        z_map = np.zeros(len(points), np.float32)
-        z_map[inside] = bilinear(depth, pix[inside])
-        valid_nb = np.zeros(len(points), bool)
-        if inside.any():
-            x0 = np.floor(pix[inside, 0]).astype(int)
-            y0 = np.floor(pix[inside, 1]).astype(int)
-            x0 = np.clip(x0, 0, depth.shape[1] - 2)
-            y0 = np.clip(y0, 0, depth.shape[0] - 2)
-            nb = np.stack([depth[y0, x0], depth[y0, x0 + 1], depth[y0 + 1, x0], depth[y0 + 1, x0 + 1]], -1)
-            valid_nb[inside] = (nb > 0).all(-1)
-        vis = inside & valid_nb & (np.abs(z_map - pc[:, 2]) < rel_tol * np.abs(pc[:, 2]))
+        z_map = np.zeros(len(points))
+        z_map[inside] = depth_at(depth, pix[inside])
+        vis = inside & (z_map > 0) & (np.abs(z_map - pc[:, 2]) < rel_tol * np.abs(pc[:, 2]))
         out.append((vis, pix))
     return out
 
