@@ -255,8 +255,8 @@ class Plane(Primitive):
         with np.errstate(divide="ignore", invalid="ignore"):
             t = num / denom
         op = -po
-        lu = (op @ self.u if op.ndim == 1 else op @ self.u) + t * (d @ self.u)
-        lv = (op @ self.v if op.ndim == 1 else op @ self.v) + t * (d @ self.v)
+        lu = op @ self.u + t * (d @ self.u)  # op: (3,) or (N, 3)
+        lv = op @ self.v + t * (d @ self.v)
         ok = (t > 1e-6) & (np.abs(lu) <= self.hu) & (np.abs(lv) <= self.hv)
         return np.where(ok, t, INF)
 

@@ -210,10 +210,9 @@ def validate_config(cfg: DictConfig) -> None:
         raise SfMError(f"refine.iterations={cfg.refine.iterations}: only 0 (coarse model) is available")
     if cfg.mapping.mapper not in ("incremental", "global"):
         raise SfMError(f"mapping.mapper={cfg.mapping.mapper!r} is not one of incremental, global")
-    for key in ("ransac_max_error", "max_error"):
-        section = cfg.verification if key == "ransac_max_error" else cfg.mapping
-        if section[key] <= 0:
-            raise SfMError(f"{'verification' if key == 'ransac_max_error' else 'mapping'}.{key} must be > 0")
+    for section, key in (("verification", "ransac_max_error"), ("mapping", "max_error")):
+        if cfg[section][key] <= 0:
+            raise SfMError(f"{section}.{key}={cfg[section][key]} must be > 0")
 
 
 def _atomic_write_json(path: Path, data: dict) -> None:
