@@ -31,7 +31,8 @@ hydra:
     chdir: false
 
 tracks:                  # task=tracks
-  ckpt: null             # a checkpoint written by train.py
+  ckpt: null             # a checkpoint written by train.py (or exported); null: the shipped one
+  transformer: true      # false: correlate the backbone features directly (ablation)
   seeds: [300]           # synthetic scene seeds (never used in training: train uses 100.., val 200..)
   variants: [textured, texture_poor]
   seed: 0                # bag sampling and perturbation

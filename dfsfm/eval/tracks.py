@@ -20,22 +20,15 @@ class TrackEvalError(ValueError):
     pass
 
 
-def load_refiner(ckpt_path: str | Path):
-    """The `MultiViewRefiner` of a `train.py` checkpoint (its network configuration is stored in it)."""
-    from ..models.refiner import build_refiner
+def load_refiner(ckpt_path: str | Path | None):
+    """The `MultiViewRefiner` of a checkpoint (train.py's or exported; None: the shipped one)."""
+    from ..models.checkpoint import CheckpointError
+    from ..models.checkpoint import load_refiner as _load
 
-    path = Path(str(ckpt_path)).expanduser()
-    if not path.is_file():
-        raise TrackEvalError(f"tracks.ckpt={path}: no such checkpoint")
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    net_cfg = dict(ckpt.get("hyper_parameters", {}).get("net_config") or {})
-    if not net_cfg:
-        raise TrackEvalError(f"{path}: no net_config in the checkpoint (not written by train.py?)")
-    net_cfg.pop("_target_", None)
-    net = build_refiner(**{**net_cfg, "pretrained": False})
-    state = {k[len("net."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("net.")}
-    net.load_state_dict(state, strict=True)
-    return net.eval()
+    try:
+        return _load(ckpt_path, option="tracks.ckpt")
+    except CheckpointError as e:
+        raise TrackEvalError(str(e)) from e
 
 
 def evaluate_tracks(cfg: DictConfig, progress: bool = True) -> dict:
@@ -46,9 +39,9 @@ def evaluate_tracks(cfg: DictConfig, progress: bool = True) -> dict:
     from ..models.module import collate_bags
 
     t = cfg.tracks
-    if t.ckpt is None:
-        raise TrackEvalError("tracks.ckpt is not set: give a checkpoint written by train.py")
     net = load_refiner(t.ckpt)
+    if not t.get("transformer", True):
+        net.transformer = None  # the backbone features correlated directly
     scene = OmegaConf.to_container(t.scene, resolve=True)
     out = {}
     for variant in t.variants:

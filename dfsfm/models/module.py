@@ -92,9 +92,9 @@ class RefinerModule(L.LightningModule):
         exp.add_images("train/heatmaps", heat, self.global_step)
 
     def configure_optimizers(self):
-        backbone = list(self.net.backbone.parameters())
-        ids = {id(p) for p in backbone}
-        rest = [p for p in self.net.parameters() if id(p) not in ids]
+        backbone = [p for p in self.net.backbone.parameters() if p.requires_grad]
+        ids = {id(p) for p in self.net.backbone.parameters()}
+        rest = [p for p in self.net.parameters() if id(p) not in ids and p.requires_grad]
         opt = torch.optim.AdamW([{"params": backbone, "lr": self.hparams.lr_backbone},
                                  {"params": rest, "lr": self.hparams.lr_attention}],
                                 weight_decay=self.hparams.weight_decay)
