@@ -37,14 +37,33 @@ verification:
   min_inlier_ratio: 0.3 # of a pair's matches; semi-dense matches of non-overlapping views are noise
 
 mapping:
-  mapper: incremental   # incremental (COLMAP) | global (GLOMAP)
+  mapper: incremental   # incremental (COLMAP) | global (GLOMAP) | known_poses (scene folder poses + intrinsics, fixed)
   max_error: 4.0        # px: initial pair, triangulation, filtering (absolute pose: 3x)
   min_num_matches: 15
   min_model_size: 3
   init_min_tri_angle: 16.0  # degrees (COLMAP's default)
 
-refine:
-  iterations: 0         # coarse model only
+refine:                 # iterative refinement: multi-view track refinement + bundle/topology adjustment
+  iterations: 2         # 0: the coarse model only
+  ckpt: null            # refiner checkpoint (train.py or exported); null: the shipped dfsfm/models/weights/refiner_synthetic.pt
+  device: auto          # auto (cuda when available) | cpu | cuda[:N]
+  max_views: 16         # longer tracks are split into segments sharing the reference view
+  reference: median     # reference view by scale depth/focal: median | smallest | largest | random
+  ba_ta_rounds: 5       # bundle adjustment / topology adjustment alternations per iteration
+  max_error: 3.0        # epsilon (px): topology adjustment's complete / merge / filter threshold
+  min_tri_angle: 1.5    # degrees: points seen under a smaller angle are filtered
+  ba_max_iterations: 100
+  max_edge: 1024        # refiner features at most this many pixels on the longest side (0: full size)
+  chunk_observations: 16384  # observations whose feature patches are held in memory at once
+  batch_tracks: 512     # track segments per refiner forward pass
+  # ablations
+  refiner: true         # false: bundle / topology adjustment only
+  transformer: true     # false: correlate the backbone features directly
+  search: null          # reference-location search w (null: the checkpoint's, 7; 1: none)
+  topology: true        # false: no track completion / merging (outlier filtering stays)
+  # refine an existing COLMAP model (e.g. from SIFT) of the images instead of building one
+  input_model: null
+  database: null        # its COLMAP database (for topology adjustment)
 
 demo:                   # the scene used when images=null
   out: outputs/demo_scene

@@ -22,6 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def sfm_config(**overrides):
     overrides.setdefault("num_threads", 1)  # COLMAP is deterministic for a seed with one thread
+    overrides.setdefault("refine.iterations", 0)  # the coarse stage (refinement: test_refinement.py)
     args = [f"{k}={v}" for k, v in overrides.items()]
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         return compose(config_name="sfm", overrides=args)

@@ -162,6 +162,22 @@ def write_model(model: Model | pycolmap.Reconstruction, path: str | Path, text: 
     return path
 
 
+def replace_model(rec: Model | pycolmap.Reconstruction, path: str | Path) -> Path:
+    """Write a model into folder `path` atomically (a temporary folder beside it, then a rename)."""
+    import os
+    import shutil
+    import tempfile
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}-", dir=path.parent))
+    write_model(rec, tmp)
+    if path.exists():
+        shutil.rmtree(path)
+    os.replace(tmp, path)
+    return path
+
+
 def read_reconstruction(path: str | Path) -> pycolmap.Reconstruction:
     path = Path(path)
     if not path.is_dir() or not any((path / f).exists() for f in ("cameras.bin", "cameras.txt")):
@@ -326,3 +342,177 @@ def sift_database(db_path: str | Path, image_dir: str | Path, names: list[str], 
 
 def set_log_level(verbose: bool) -> None:
     pycolmap.logging.minloglevel = 0 if verbose else 2
+
+
+# ---- refinement: observations, bundle adjustment, topology adjustment ----------------------------
+@dataclass
+class TrackObservations:
+    """Every observation of every 3D point of a reconstruction, grouped by point (ascending id)."""
+
+    point_id: np.ndarray  # (N,) int64
+    image_id: np.ndarray  # (N,) int64
+    point2D_idx: np.ndarray  # (N,) int64
+    xy: np.ndarray  # (N, 2) the observation's keypoint, dfsfm pixels
+    projected: np.ndarray  # (N, 2) its 3D point projected with the current pose and camera, dfsfm pixels
+    depth: np.ndarray  # (N,) z of the 3D point in the camera
+    focal: np.ndarray  # (N,) the camera's focal length (mean of fx, fy), pixels
+
+    def __len__(self) -> int:
+        return len(self.point_id)
+
+
+def track_observations(rec: pycolmap.Reconstruction) -> TrackObservations:
+    rows, xyz = [], {}
+    for pid, p in rec.points3D.items():
+        xyz[int(pid)] = np.asarray(p.xyz, np.float64)
+        for e in p.track.elements:
+            rows.append((int(pid), int(e.image_id), int(e.point2D_idx)))
+    arr = np.array(rows, np.int64).reshape(-1, 3)
+    arr = arr[np.lexsort((arr[:, 1], arr[:, 0]))]
+    n = len(arr)
+    xy, proj = np.zeros((n, 2)), np.zeros((n, 2))
+    depth, focal = np.zeros(n), np.zeros(n)
+    pts = np.stack([xyz[int(p)] for p in arr[:, 0]]) if n else np.zeros((0, 3))
+    for iid in np.unique(arr[:, 1]):
+        sel = np.flatnonzero(arr[:, 1] == iid)
+        image = rec.images[int(iid)]
+        kp = np.array([p.xy for p in image.points2D], np.float64).reshape(-1, 2)
+        xy[sel] = from_colmap_xy(kp[arr[sel, 2]])
+        cam = camera_from_colmap(rec.cameras[image.camera_id])
+        pc = pose_from_colmap(image.cam_from_world()).transform(pts[sel])
+        proj[sel], _ = cam.project(pc)
+        depth[sel] = pc[:, 2]
+        focal[sel] = float(np.mean(cam.focal))
+    return TrackObservations(arr[:, 0], arr[:, 1], arr[:, 2], xy, proj, depth, focal)
+
+
+def set_keypoints(rec: pycolmap.Reconstruction, image_id: np.ndarray, point2D_idx: np.ndarray,
+                  xy: np.ndarray) -> None:
+    """Move keypoints `(image_id, point2D_idx)` of the reconstruction to `xy` (dfsfm pixels)."""
+    cxy = to_colmap_xy(xy)
+    for iid in np.unique(image_id):
+        sel = np.flatnonzero(image_id == iid)
+        pts = rec.images[int(iid)].points2D
+        for k in sel:
+            pts[int(point2D_idx[k])].xy = cxy[k]
+    rec.update_point_3d_errors()
+
+
+def farthest_views(rec: pycolmap.Reconstruction) -> tuple[int, int]:
+    """Image ids of the two registered images whose camera centres are farthest apart."""
+    ids = sorted(int(i) for i in rec.reg_image_ids())
+    centres = np.stack([np.asarray(rec.images[i].projection_center(), np.float64) for i in ids])
+    d = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
+    a, b = np.unravel_index(int(np.argmax(d)), d.shape)
+    return ids[a], ids[b]
+
+
+def bundle_adjust(rec: pycolmap.Reconstruction, refine_poses: bool = True, refine_intrinsics: bool = True,
+                  loss_scale: float = 1.0, max_iterations: int = 100, num_threads: int = -1) -> dict:
+    """Bundle adjustment of all registered images and points with a Cauchy loss.
+
+    Gauge (paper supplementary, after COLMAP): the pose of one of the two farthest-apart views is
+    held fixed; COLMAP's two-camera gauge then fixes one translation component of a second view.
+    `refine_poses=False` holds every pose fixed (known-pose triangulation refinement).
+    """
+    o = pycolmap.BundleAdjustmentOptions()
+    o.print_summary = False
+    o.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    o.ceres.loss_function_scale = float(loss_scale)
+    o.ceres.solver_options.max_num_iterations = int(max_iterations)
+    o.ceres.solver_options.num_threads = int(num_threads)
+    o.refine_focal_length = bool(refine_intrinsics)
+    o.refine_extra_params = bool(refine_intrinsics)
+    o.refine_principal_point = False
+    o.refine_rig_from_world = bool(refine_poses)
+    config = pycolmap.BundleAdjustmentConfig()
+    for iid in rec.reg_image_ids():
+        config.add_image(iid)
+    if refine_poses and rec.num_reg_images() >= 2:
+        fixed, _ = farthest_views(rec)
+        config.set_constant_rig_from_world_pose(rec.images[fixed].frame_id)
+        config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    summary = pycolmap.create_default_bundle_adjuster(o, config, rec).solve()
+    rec.update_point_3d_errors()
+    return {"termination": str(getattr(summary, "termination_type", "")).rsplit(".", 1)[-1]}
+
+
+class TopologyAdjuster:
+    """Track topology adjustment with COLMAP's triangulator on the database's correspondence graph:
+    complete tracks with observations that failed before, merge tracks, filter observations whose
+    reprojection error exceeds a threshold. Without a database only the filter is available."""
+
+    def __init__(self, rec: pycolmap.Reconstruction, db_path: str | Path | None = None,
+                 min_num_matches: int = 15):
+        self.rec, self.db, self.mapper = rec, None, None
+        if db_path is not None:
+            self.db = pycolmap.Database.open(str(db_path))
+            opts = pycolmap.DatabaseCacheOptions()
+            opts.min_num_matches = int(min_num_matches)
+            cache = pycolmap.DatabaseCache.create(self.db, opts)
+            self.mapper = pycolmap.IncrementalMapper(cache)
+            self.mapper.begin_reconstruction(rec)
+            self.observations = self.mapper.observation_manager
+        else:
+            self.observations = pycolmap.ObservationManager(rec)
+
+    @property
+    def can_complete(self) -> bool:
+        return self.mapper is not None
+
+    def complete_and_merge(self, max_error: float) -> int:
+        """Observations added by completing and merging tracks (0 without a database)."""
+        if self.mapper is None:
+            return 0
+        o = pycolmap.IncrementalTriangulatorOptions()
+        o.complete_max_reproj_error = float(max_error)
+        o.merge_max_reproj_error = float(max_error)
+        before = self.rec.compute_num_observations()
+        self.mapper.complete_and_merge_tracks(o)
+        return int(self.rec.compute_num_observations() - before)
+
+    def filter(self, max_error: float, min_tri_angle: float = 1.5) -> int:
+        """Observations removed: reprojection error above `max_error`, negative depth, or a point
+        seen under less than `min_tri_angle` degrees."""
+        n = int(self.observations.filter_all_points3D(float(max_error), float(min_tri_angle)))
+        self.rec.update_point_3d_errors()
+        return n
+
+    def close(self) -> None:
+        if self.mapper is not None:
+            self.mapper.end_reconstruction(False)
+            self.mapper = None
+        if self.db is not None:
+            self.db.close()
+            self.db = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def triangulate_known_poses(rec: pycolmap.Reconstruction, db_path: str | Path, image_dir: str | Path,
+                            out_dir: str | Path, max_error: float, num_threads: int = -1) -> pycolmap.Reconstruction:
+    """Points triangulated from the database's verified matches with the poses and cameras of `rec`
+    held fixed (COLMAP's point_triangulator)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    o = pycolmap.IncrementalPipelineOptions()
+    o.num_threads = int(num_threads)
+    o.triangulation.complete_max_reproj_error = float(max_error)
+    o.triangulation.merge_max_reproj_error = float(max_error)
+    o.mapper.filter_max_reproj_error = float(max_error)
+    return pycolmap.triangulate_points(rec, str(db_path), str(image_dir), str(out_dir), clear_points=True,
+                                       options=o, refine_intrinsics=False)
+
+
+def reconstruction_from_poses(cameras: dict[int, Camera], images: list[tuple[int, str, int, Pose]]
+                              ) -> pycolmap.Reconstruction:
+    """A reconstruction without points: cameras (id -> Camera) and registered images
+    (image_id, name, camera_id, cam_from_world)."""
+    model = Model(cameras=dict(cameras))
+    for iid, name, cid, pose in images:
+        model.images[iid] = ImageRecord(name, cid, pose)
+    return model_to_reconstruction(model)

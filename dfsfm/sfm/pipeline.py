@@ -88,6 +88,7 @@ class ImageSet:
     sizes: dict[str, tuple[int, int]]  # name -> (W, H) of the upright image
     paths: dict[str, Path]
     intrinsics: dict[str, np.ndarray] | None = None  # from a scene folder's intrins/
+    poses: dict | None = None  # name -> cam_from_world Pose, from a scene folder's poses/
     cache_size: int = 64  # decoded images kept in memory by `load`
     _cache: dict = field(default_factory=dict, repr=False)
 
@@ -110,7 +111,7 @@ def resolve_inputs(cfg: DictConfig, progress: bool = True) -> ImageSet:
         raise SfMError(f"images={root}: no such folder")
     if not root.is_dir():
         raise SfMError(f"images={root}: not a folder (give a folder of images or a scene folder)")
-    intrinsics = None
+    intrinsics = poses = None
     if (root / "images").is_dir():
         image_dir = root / "images"
         try:
@@ -122,6 +123,8 @@ def resolve_inputs(cfg: DictConfig, progress: bool = True) -> ImageSet:
             scene = None
         if scene is not None and scene.has_intrinsics:
             intrinsics = {v.name: v.K for v in scene.views}
+        if scene is not None and scene.has_poses:
+            poses = {v.name: v.cam_from_world for v in scene.views}
     else:
         image_dir = root
     paths = list_images(image_dir)
@@ -141,7 +144,9 @@ def resolve_inputs(cfg: DictConfig, progress: bool = True) -> ImageSet:
         raise SfMError(f"images={root}: {len(names)} readable image(s) in {image_dir}; SfM needs at least 2")
     if cfg.camera.known_intrinsics and intrinsics is None:
         raise SfMError(f"camera.known_intrinsics=true but {root} has no intrins/ folder with a K per image")
-    return ImageSet(image_dir, names, sizes, ok_paths, intrinsics)
+    if cfg.mapping.mapper == "known_poses" and poses is None:
+        raise SfMError(f"mapping.mapper=known_poses but {root} is not a scene folder with a poses/ file per image")
+    return ImageSet(image_dir, names, sizes, ok_paths, intrinsics, poses)
 
 
 def make_demo_scene(cfg: DictConfig, progress: bool = True) -> Path:
@@ -201,15 +206,24 @@ def build_cameras(cfg: DictConfig, images: ImageSet):
 
 
 # ---- the task ------------------------------------------------------------------------------------
+MAPPERS = ("incremental", "global", "known_poses")
+
+
 def validate_config(cfg: DictConfig) -> None:
     for key in ("r", "detector_r"):
         r = cfg.quantization[key]
         if not isinstance(r, (int, float)) or r < 0:
             raise SfMError(f"quantization.{key}={r!r} must be a number >= 0 (0 disables quantization)")
-    if cfg.refine.iterations != 0:
-        raise SfMError(f"refine.iterations={cfg.refine.iterations}: only 0 (coarse model) is available")
-    if cfg.mapping.mapper not in ("incremental", "global"):
-        raise SfMError(f"mapping.mapper={cfg.mapping.mapper!r} is not one of incremental, global")
+    from .refinement import RefineSettings
+
+    try:
+        RefineSettings.from_config(cfg.refine)
+    except ValueError as e:
+        raise SfMError(str(e)) from e
+    if cfg.mapping.mapper not in MAPPERS:
+        raise SfMError(f"mapping.mapper={cfg.mapping.mapper!r} is not one of {', '.join(MAPPERS)}")
+    if cfg.mapping.mapper == "known_poses" and cfg.matcher.get("name") == "sift":
+        raise SfMError("mapping.mapper=known_poses needs a dfsfm matcher (matcher=sift writes its own cameras)")
     for section, key in (("verification", "ransac_max_error"), ("mapping", "max_error")):
         if cfg[section][key] <= 0:
             raise SfMError(f"{section}.{key}={cfg[section][key]} must be > 0")
@@ -282,22 +296,13 @@ def filter_matches(cfg: DictConfig, images: ImageSet, forward: dict, backward: d
     return kept, totals
 
 
-def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
-    """Coarse SfM from a folder of images; returns the summary (also written to summary.json)."""
+def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, summary: dict,
+               progress: bool = True):
+    """Pairs, matching, filtering, quantization, database, verification and mapping; returns the
+    models COLMAP built, best first, and the database path (the `summary` is filled in)."""
     from . import colmap
     from .quantization import build_keypoints, quantize_matches
 
-    validate_config(cfg)
-    colmap.set_log_level(bool(cfg.verbose))
-    out = Path(str(cfg.output)).expanduser()
-    out.mkdir(parents=True, exist_ok=True)
-    stages = StageLog()
-    summary: dict = {"output": str(out)}
-
-    with stages.stage("inputs"):
-        images = resolve_inputs(cfg, progress)
-    summary["images"] = {"total": len(images.names), "folder": str(images.image_dir)}
-    log.info("%d images in %s", len(images.names), images.image_dir)
     cameras, image_camera, focal_sources = build_cameras(cfg, images)
     summary["cameras"] = {"count": len(cameras), "mode": focal_sources.pop("mode"),
                           "focal_sources": focal_sources}
@@ -358,9 +363,16 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
                     init_min_tri_angle=cfg.mapping.init_min_tri_angle)
                 models = colmap.map_incremental(db_path, images.image_dir, models_dir, opts,
                                                 len(images.names), progress)
-            else:
+            elif cfg.mapping.mapper == "global":
                 models = colmap.map_global(db_path, images.image_dir, models_dir, cfg.num_threads,
                                            cfg.seed, cfg.mapping.min_num_matches)
+            else:  # known_poses: triangulate the verified matches with the scene's poses held fixed
+                rec = colmap.reconstruction_from_poses(
+                    {cid: cam for cid, (cam, _) in cameras.items()},
+                    [(image_ids[n], n, image_camera[n], images.poses[n]) for n in images.names])
+                rec = colmap.triangulate_known_poses(rec, db_path, images.image_dir, models_dir,
+                                                     cfg.mapping.max_error, cfg.num_threads)
+                models = {0: rec} if rec.num_points3D() else {}
         finally:
             shutil.rmtree(models_dir, ignore_errors=True)
     if not models:
@@ -371,32 +383,121 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
         raise SfMError(f"no model could be built from {len(images.names)} images: {why} "
                        f"(mapping.min_num_matches={cfg.mapping.min_num_matches}, "
                        f"verification.ransac_max_error={cfg.verification.ransac_max_error})")
-    ranked = sorted(models.values(), key=_model_rank)
+    summary["matcher"] = matcher_name
+    return sorted(models.values(), key=_model_rank), db_path
+
+
+def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
+    """SfM from a folder of images: the coarse model, then `refine.iterations` refinement
+    iterations; returns the summary (also written to summary.json).
+
+    Modes: the full pipeline (default); `refine.input_model=DIR` refines an existing COLMAP model of
+    the images (with `refine.database` for topology adjustment); `mapping.mapper=known_poses`
+    triangulates with a scene folder's poses and intrinsics held fixed and refines with them fixed.
+    """
+    from . import colmap
+    from .refinement import RefinementError, RefineSettings, load_configured_refiner, run_refinement
+    from .report import gt_comparison
+
+    validate_config(cfg)
+    known_poses = cfg.mapping.mapper == "known_poses"
+    if known_poses and not cfg.camera.known_intrinsics:
+        cfg = OmegaConf.merge(cfg, {"camera": {"known_intrinsics": True}})  # known poses come with K
+    colmap.set_log_level(bool(cfg.verbose))
+    out = Path(str(cfg.output)).expanduser()
+    out.mkdir(parents=True, exist_ok=True)
+    stages = StageLog()
+    summary: dict = {"output": str(out)}
+    settings = RefineSettings.from_config(cfg.refine)
+    net = None
+    if settings.iterations and settings.refiner:
+        try:  # before the long stages: a missing checkpoint fails at once
+            net = load_configured_refiner(cfg.refine)
+        except ValueError as e:
+            raise SfMError(str(e)) from e
+
+    with stages.stage("inputs"):
+        images = resolve_inputs(cfg, progress)
+    summary["images"] = {"total": len(images.names), "folder": str(images.image_dir)}
+    log.info("%d images in %s", len(images.names), images.image_dir)
+    scene_root = images.image_dir.parent if images.image_dir.name == "images" else None
+    if cfg.refine.input_model is not None:
+        ranked, db_path = [read_input_model(cfg, images)], cfg.refine.database
+        summary.update({"mode": "refine_model", "matcher": "input model", "pairs": 0, "verified_pairs": 0,
+                        "cameras": {"count": len(ranked[0].cameras), "mode": "input model"}})
+    else:
+        ranked, db_path = coarse_sfm(cfg, images, out, stages, summary, progress)
+        summary["mode"] = "known_poses" if known_poses else "full"
     coarse = ranked[0]
-    _replace_model(coarse, out / "coarse")
+    colmap.replace_model(coarse, out / "coarse")
     shutil.rmtree(out / "coarse_models", ignore_errors=True)
     if len(ranked) > 1:
         for k, m in enumerate(ranked):
-            _replace_model(m, out / "coarse_models" / str(k))
+            colmap.replace_model(m, out / "coarse_models" / str(k))
     coarse.export_PLY(str(out / "coarse.ply"))
-    stats = colmap.reconstruction_stats(coarse)
-    registered = {coarse.images[i].name for i in coarse.reg_image_ids()}
-    summary.update({
-        "matcher": matcher_name,
-        "models": [colmap.reconstruction_stats(m) for m in ranked],
-        "coarse": stats,
-        "unregistered": [n for n in images.names if n not in registered],
-        "stages": stages.stages,
-    })
-    summary["warnings"] = focal_warnings(coarse, cfg.camera.plausible_focal_ratio)
+    summary.update({"models": [colmap.reconstruction_stats(m) for m in ranked],
+                    "coarse": colmap.reconstruction_stats(coarse), "stages": stages.stages})
+    gt = gt_comparison(out / "coarse", scene_root) if scene_root is not None else None
+    if gt is not None:
+        summary["ground_truth_coarse"] = gt
+
+    final = coarse
+    for old in out.glob("refined_iter*"):  # a rerun with fewer iterations leaves no stale models
+        shutil.rmtree(old, ignore_errors=True)
+    if settings.iterations:
+        rec = colmap.read_reconstruction(out / "coarse")
+        try:
+            history = run_refinement(rec, settings, net, images.load, db_path, out, stages,
+                                     fix_poses=known_poses, fix_intrinsics=bool(cfg.camera.known_intrinsics),
+                                     seed=int(cfg.seed), num_threads=int(cfg.num_threads), progress=progress)
+        except RefinementError as e:
+            _atomic_write_json(out / "summary.json", {**summary, "error": str(e)})
+            raise SfMError(f"{e} (refine.max_error={settings.max_error}, refine.ckpt={cfg.refine.ckpt})") from e
+        for h in history:
+            if scene_root is not None:
+                h["ground_truth"] = gt_comparison(out / f"refined_iter{h['iteration']}", scene_root)
+        colmap.replace_model(rec, out / "refined")
+        rec.export_PLY(str(out / "refined.ply"))
+        summary["refinement"] = history
+        summary["refined"] = colmap.reconstruction_stats(rec)
+        final = rec
+    else:
+        shutil.rmtree(out / "refined", ignore_errors=True)
+    registered = {final.images[i].name for i in final.reg_image_ids()}
+    summary["final_model"] = "refined" if settings.iterations else "coarse"
+    summary["unregistered"] = [n for n in images.names if n not in registered]
+    summary["warnings"] = focal_warnings(final, cfg.camera.plausible_focal_ratio)
     for w in summary["warnings"]:
         log.warning("%s", w)
-    from .report import gt_comparison
-    gt = gt_comparison(out / "coarse", images.image_dir.parent) if images.image_dir.name == "images" else None
+    gt = gt_comparison(out / summary["final_model"], scene_root) if scene_root is not None else None
     if gt is not None:
         summary["ground_truth"] = gt
     _atomic_write_json(out / "summary.json", summary)
     return summary
+
+
+def read_input_model(cfg: DictConfig, images: ImageSet):
+    """`refine.input_model`: an existing COLMAP model whose images are all in the image folder."""
+    from . import colmap
+
+    path = Path(str(cfg.refine.input_model)).expanduser()
+    try:
+        rec = colmap.read_reconstruction(path)
+    except FileNotFoundError as e:
+        raise SfMError(f"refine.input_model={path}: {e}") from e
+    missing = [rec.images[i].name for i in rec.reg_image_ids() if rec.images[i].name not in images.paths]
+    if missing:
+        raise SfMError(f"refine.input_model={path}: image {missing[0]} of the model is not in {images.image_dir}"
+                       + (f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""))
+    if rec.num_points3D() == 0:
+        raise SfMError(f"refine.input_model={path}: the model has no 3D points to refine")
+    db = cfg.refine.database
+    if db is not None and not Path(str(db)).is_file():
+        raise SfMError(f"refine.database={db}: no such COLMAP database")
+    if db is None:
+        log.warning("refine.database is not set: topology adjustment only filters observations "
+                    "(completing and merging tracks needs the model's database)")
+    return rec
 
 
 def _model_rank(rec):
@@ -426,15 +527,3 @@ def focal_warnings(rec, plausible_ratio) -> list[str]:
                        f"is {ratio:.2f} x the longest image side, outside camera.plausible_focal_ratio="
                        f"[{lo}, {hi}]; the model is likely wrong")
     return out
-
-
-def _replace_model(rec, path: Path) -> None:
-    """Write a model into `path` atomically (temporary folder, then rename)."""
-    from .colmap import write_model
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}-", dir=path.parent))
-    write_model(rec, tmp)
-    if path.exists():
-        shutil.rmtree(path)
-    os.replace(tmp, path)

@@ -37,6 +37,20 @@ def gt_comparison(model_dir: Path, scene_root: Path) -> dict | None:
     return out
 
 
+def _gt_lines(gt: dict, label: str) -> list[str]:
+    auc = "  ".join(f"@{k}°={v:.1f}" for k, v in gt["auc"].items())
+    return [f"{label:<12}pose AUC {auc}",
+            f"            rotation error median={gt['median_rotation_error_deg']:.3f}° "
+            f"max={gt['max_rotation_error_deg']:.3f}°; translation median="
+            f"{gt['median_translation_error_deg']:.3f}°"
+            + (f"; focal error median={gt['median_focal_error_pct']:.2f}%" if "median_focal_error_pct" in gt else "")]
+
+
+def _model_line(label: str, c: dict) -> str:
+    return (f"{label:<12}{c['registered_images']} images  {c['points']} points  track length="
+            f"{c['mean_track_length']:.2f}  reprojection error={c['mean_reprojection_error']:.3f} px")
+
+
 def print_summary(summary: dict, cfg=None) -> None:
     c = summary["coarse"]
     lines = [f"images      {c['registered_images']}/{summary['images']['total']} registered"
@@ -46,20 +60,18 @@ def print_summary(summary: dict, cfg=None) -> None:
         m = summary["matches"]
         lines.append(f"matches     raw={m['raw']}  quantized(r={m['quantization_r']})={m['quantized']}  "
                      f"keypoints/image={m['mean_keypoints_per_image']:.0f}")
-    lines.append(f"points      {c['points']}  track length={c['mean_track_length']:.2f}  "
-                 f"reprojection error={c['mean_reprojection_error']:.3f} px")
+    lines.append(_model_line("coarse", c))
+    for h in summary.get("refinement", []):
+        lines.append(_model_line(f"refined {h['iteration'] + 1}", h)
+                     + (f"  shift={h['median_keypoint_shift_px']:.2f} px" if "median_keypoint_shift_px" in h else ""))
     lines.append("stages      " + "  ".join(f"{k}={v['seconds']:.1f}s/{v['peak_memory_mb']:.0f}MB"
                                           for k, v in summary["stages"].items()))
     if summary.get("unregistered"):
         lines.append(f"unregistered {', '.join(summary['unregistered'])}")
-    gt = summary.get("ground_truth")
-    if gt:
-        auc = "  ".join(f"@{k}°={v:.1f}" for k, v in gt["auc"].items())
-        lines.append(f"vs GT       pose AUC {auc}")
-        lines.append(f"            rotation error median={gt['median_rotation_error_deg']:.3f}° "
-                     f"max={gt['max_rotation_error_deg']:.3f}°; translation median="
-                     f"{gt['median_translation_error_deg']:.3f}°"
-                     + (f"; focal error median={gt['median_focal_error_pct']:.2f}%"
-                        if "median_focal_error_pct" in gt else ""))
-    lines.append(f"output      {summary['output']}/coarse (COLMAP), coarse.ply, summary.json")
+    if summary.get("ground_truth_coarse") and summary.get("refinement"):
+        lines += _gt_lines(summary["ground_truth_coarse"], "vs GT coarse")
+    if summary.get("ground_truth"):
+        lines += _gt_lines(summary["ground_truth"], "vs GT" if not summary.get("refinement") else "vs GT final")
+    final = summary.get("final_model", "coarse")
+    lines.append(f"output      {summary['output']}/{final} (COLMAP), {final}.ply, summary.json")
     print("\n".join(lines))

@@ -1,0 +1,318 @@
+"""Iterative refinement (paper Sec. 3.2.2): multi-view track refinement, then alternating bundle
+adjustment (BA) and track topology adjustment (TA).
+
+Each iteration:
+1. Tracks from the current model (3D point -> observations). The reference view of a track is
+   chosen by the scale s = depth / focal of its observations (`refine.reference`: the view of median
+   scale by default). Tracks with more than `refine.max_views` views are split into segments that
+   share the reference view; every observation is refined exactly once (the reference candidate is
+   chosen on the summed variance of all segments of its track).
+2. The refiner re-localises every observation (batched, memory-bounded chunks, CPU or GPU); the
+   refined locations become the model's keypoints.
+3. `refine.ba_ta_rounds` alternations of BA (Cauchy loss, gauge fixed on the farthest views) and TA
+   (complete tracks with observations that failed before, merge tracks, filter observations with a
+   reprojection error above `refine.max_error`), then a final BA.
+4. The refined points projected with the new poses are the refiner's input in the next iteration.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from ..models.refiner import extract_patches
+
+log = logging.getLogger("dfsfm")
+
+REFERENCE_STRATEGIES = ("median", "smallest", "largest", "random")
+
+
+@dataclass
+class Segments:
+    """Track segments for the refiner: row s holds observation indices, the reference first."""
+
+    obs: np.ndarray  # (S, V) int64 indices into the observations, -1 = padding
+    track: np.ndarray  # (S,) int64 track of each segment
+    num_tracks: int
+
+    @property
+    def valid(self) -> np.ndarray:
+        return self.obs >= 0
+
+
+def track_starts(point_id: np.ndarray) -> np.ndarray:
+    """Start index of each track in observations sorted by point id, plus the end."""
+    if len(point_id) == 0:
+        return np.zeros(1, np.int64)
+    change = np.flatnonzero(np.diff(point_id)) + 1
+    return np.concatenate([[0], change, [len(point_id)]]).astype(np.int64)
+
+
+def select_references(scale: np.ndarray, starts: np.ndarray, strategy: str = "median",
+                      rng: np.random.Generator | None = None) -> np.ndarray:
+    """Observation index of the reference view of each track. `scale (N,)` is depth / focal; the
+    median of an even-length track is its lower median."""
+    if strategy not in REFERENCE_STRATEGIES:
+        raise ValueError(f"refine.reference={strategy!r} is not one of {', '.join(REFERENCE_STRATEGIES)}")
+    rng = rng or np.random.default_rng(0)
+    refs = np.empty(len(starts) - 1, np.int64)
+    for t in range(len(starts) - 1):
+        a, b = int(starts[t]), int(starts[t + 1])
+        s = scale[a:b]
+        if strategy == "random":
+            k = int(rng.integers(b - a))
+        elif strategy == "smallest":
+            k = int(np.argmin(s))
+        elif strategy == "largest":
+            k = int(np.argmax(s))
+        else:
+            k = int(np.argsort(s, kind="stable")[(b - a - 1) // 2])
+        refs[t] = a + k
+    return refs
+
+
+def build_segments(starts: np.ndarray, refs: np.ndarray, max_views: int) -> Segments:
+    """Split every track into segments of at most `max_views` views that all start with the track's
+    reference; the queries are spread over as few segments as possible and each appears once."""
+    if max_views < 2:
+        raise ValueError(f"refine.max_views={max_views} must be >= 2 (a reference and a query)")
+    rows, owner = [], []
+    for t in range(len(starts) - 1):
+        a, b = int(starts[t]), int(starts[t + 1])
+        queries = [i for i in range(a, b) if i != refs[t]]
+        for k in range(0, len(queries), max_views - 1):
+            rows.append([int(refs[t])] + queries[k:k + max_views - 1])
+            owner.append(t)
+    V = max((len(r) for r in rows), default=1)
+    obs = np.full((len(rows), V), -1, np.int64)
+    for s, r in enumerate(rows):
+        obs[s, :len(r)] = r
+    return Segments(obs, np.asarray(owner, np.int64), len(starts) - 1)
+
+
+def _chunks(segments: Segments, budget: int):
+    """Segment index ranges holding at most ~`budget` observation slots, never splitting a track."""
+    sizes = segments.valid.sum(1)
+    start, used = 0, 0
+    for s in range(len(sizes)):
+        new_track = s == 0 or segments.track[s] != segments.track[s - 1]
+        if new_track and used and used + sizes[s] > budget:
+            yield start, s
+            start, used = s, 0
+        used += sizes[s]
+    if start < len(sizes):
+        yield start, len(sizes)
+
+
+def _to_tensor(image: np.ndarray, max_edge: int, device) -> tuple[torch.Tensor, float]:
+    h, w = image.shape[:2]
+    s = min(1.0, float(max_edge) / max(h, w)) if max_edge else 1.0
+    x = torch.from_numpy(np.array(image)).to(device).permute(2, 0, 1)[None].float() / 255
+    if s < 1.0:
+        x = F.interpolate(x, size=(round(h * s), round(w * s)), mode="area")
+    return x, s
+
+
+@torch.inference_mode()
+def refine_observations(net, load_image, image_names: dict[int, str], image_id: np.ndarray,
+                        locations: np.ndarray, segments: Segments, device="cpu", max_edge: int = 1024,
+                        chunk_observations: int = 16384, batch_tracks: int = 512,
+                        progress: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Refined locations `(N, 2)` and variances `(N,)` (px^2; 0 for references) of the observations
+    `(image_id (N,), locations (N, 2))` in original-image pixels. Features are computed at most at
+    `max_edge` pixels; images are processed per chunk of at most `chunk_observations` observations."""
+    p = net.p
+    refined = np.asarray(locations, np.float64).copy()
+    variance = np.zeros(len(locations))
+    net = net.to(device)
+    total = int(segments.valid.sum())
+    bar = tqdm(total=total, desc="refining tracks", unit="obs", disable=not progress)
+    for s0, s1 in _chunks(segments, chunk_observations):
+        seg = segments.obs[s0:s1]
+        valid = seg >= 0
+        slots = np.flatnonzero(valid.ravel())
+        slot_obs = seg.ravel()[slots]
+        slot_img = image_id[slot_obs]
+        loc_scaled = np.zeros((len(slots), 2))
+        slot_scale = np.ones(len(slots))  # feature-map / original-image scale of each slot
+        patches = None
+        for iid in np.unique(slot_img):
+            x, s = _to_tensor(load_image(image_names[int(iid)]), max_edge, device)
+            feats = net.features(x)
+            sel = np.flatnonzero(slot_img == iid)
+            loc = (locations[slot_obs[sel]] + 0.5) * s - 0.5
+            loc_scaled[sel], slot_scale[sel] = loc, s
+            pt = extract_patches(feats, torch.zeros(1, len(sel), dtype=torch.long, device=device),
+                                 torch.as_tensor(loc[None], dtype=torch.float32, device=device), p)[0]
+            if patches is None:
+                patches = feats.new_zeros(len(slots), p, p, feats.shape[1])
+            patches[torch.as_tensor(sel, device=device)] = pt
+        # back to (S, V, ...) layout, padding views zero
+        S, V = seg.shape
+        full = patches.new_zeros(S * V, p, p, patches.shape[-1])
+        full[torch.as_tensor(slots, device=device)] = patches
+        full = full.reshape(S, V, p, p, -1)
+        loc_full = np.zeros((S * V, 2))
+        loc_full[slots] = loc_scaled
+        scale_full = np.ones(S * V)
+        scale_full[slots] = slot_scale
+        scale_full = scale_full.reshape(S, V)
+        loc_t = torch.as_tensor(loc_full.reshape(S, V, 2), dtype=torch.float32, device=device)
+        valid_t = torch.as_tensor(valid, device=device)
+        cand_mean, cand_var, offsets = [], [], None
+        for b0 in range(0, S, batch_tracks):
+            out = net.match(full[b0:b0 + batch_tracks], loc_t[b0:b0 + batch_tracks], valid_t[b0:b0 + batch_tracks])
+            cand_mean.append(out.candidate_mean.cpu())
+            cand_var.append(out.candidate_variance.cpu())
+            offsets = out.candidate_offsets.cpu()
+            bar.update(int(valid[b0:b0 + batch_tracks].sum()))
+        cand_mean = torch.cat(cand_mean).double()  # (S, K, Q, 2)
+        cand_var = torch.cat(cand_var).double()  # (S, K, Q)
+        # the reference candidate of a track: smallest variance summed over all its segments
+        track = torch.as_tensor(segments.track[s0:s1] - segments.track[s0])
+        n_tracks = int(track.max()) + 1
+        per_track = torch.zeros(n_tracks, cand_var.shape[1], dtype=torch.float64)
+        per_track.index_add_(0, track, cand_var.sum(-1))
+        best = per_track.argmin(1)[track]  # (S,)
+        rows = torch.arange(S)
+        q_off = cand_mean[rows, best].numpy()  # (S, Q, 2)
+        q_var = cand_var[rows, best].numpy()  # (S, Q)
+        r_off = offsets[best].double().numpy()  # (S, 2)
+        sc = scale_full[:, 0]
+        ref_loc = loc_full.reshape(S, V, 2)[:, 0] + r_off
+        refined[seg[:, 0]] = (ref_loc + 0.5) / sc[:, None] - 0.5
+        qv = valid[:, 1:]
+        q_obs = seg[:, 1:][qv]
+        q_sc = scale_full[:, 1:][qv]
+        q_loc = loc_full.reshape(S, V, 2)[:, 1:][qv] + q_off[qv]
+        refined[q_obs] = (q_loc + 0.5) / q_sc[:, None] - 0.5
+        variance[q_obs] = q_var[qv] / q_sc ** 2
+    bar.close()
+    return refined, variance
+
+
+def resolve_device(name: str) -> str:
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"refine.device={name}: CUDA is not available on this machine")
+    if name != "cpu" and not name.startswith("cuda"):
+        raise ValueError(f"refine.device={name!r} is not one of auto, cpu, cuda[:N]")
+    return name
+
+
+@dataclass
+class RefineSettings:
+    """`cfg.refine`, checked."""
+
+    iterations: int
+    refiner: bool
+    max_views: int
+    reference: str
+    ba_ta_rounds: int
+    topology: bool
+    max_error: float
+    min_tri_angle: float
+    ba_max_iterations: int
+    device: str
+    max_edge: int
+    chunk_observations: int
+    batch_tracks: int
+
+    @classmethod
+    def from_config(cls, r) -> "RefineSettings":
+        def need(key, ok, what):
+            if not ok(r[key]):
+                raise ValueError(f"refine.{key}={r[key]!r} must be {what}")
+
+        need("iterations", lambda v: isinstance(v, int) and v >= 0, "an integer >= 0 (0: coarse model only)")
+        need("max_views", lambda v: isinstance(v, int) and v >= 2, "an integer >= 2")
+        need("reference", lambda v: v in REFERENCE_STRATEGIES, f"one of {', '.join(REFERENCE_STRATEGIES)}")
+        need("ba_ta_rounds", lambda v: isinstance(v, int) and v >= 0, "an integer >= 0")
+        need("max_error", lambda v: isinstance(v, (int, float)) and v > 0, "a number > 0 (pixels)")
+        need("chunk_observations", lambda v: isinstance(v, int) and v > 0, "an integer > 0")
+        need("batch_tracks", lambda v: isinstance(v, int) and v > 0, "an integer > 0")
+        need("max_edge", lambda v: isinstance(v, int) and v >= 0, "an integer >= 0 (0: full resolution)")
+        return cls(int(r.iterations), bool(r.refiner), int(r.max_views), str(r.reference), int(r.ba_ta_rounds),
+                   bool(r.topology), float(r.max_error), float(r.min_tri_angle), int(r.ba_max_iterations),
+                   resolve_device(str(r.device)), int(r.max_edge), int(r.chunk_observations), int(r.batch_tracks))
+
+
+def load_configured_refiner(r):
+    """The refiner of `cfg.refine` (checkpoint, `transformer` and `search` ablation switches)."""
+    from ..models.checkpoint import load_refiner
+
+    net = load_refiner(r.ckpt, option="refine.ckpt")
+    if not r.transformer:
+        net.transformer = None  # correlate the backbone features directly
+    if r.search is not None:
+        w = int(r.search)
+        if w < 1 or w % 2 == 0 or w > net.p:
+            raise ValueError(f"refine.search={r.search} must be odd, >= 1 and <= the patch size {net.p}")
+        net.w = w
+    return net
+
+
+def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_dir, stages,
+                   fix_poses: bool = False, fix_intrinsics: bool = False, seed: int = 0,
+                   num_threads: int = -1, progress: bool = True) -> list[dict]:
+    """Refine reconstruction `rec` in place; writes `out_dir/refined_iter<k>/` after each iteration
+    and returns per-iteration statistics. `db_path` (or None) gives TA its correspondence graph."""
+    from . import colmap
+
+    names = {int(i): rec.images[i].name for i in rec.images}
+    history = []
+    for it in range(settings.iterations):
+        with stages.stage(f"refine_iter{it}"):
+            stat: dict = {"iteration": it}
+            obs = colmap.track_observations(rec)
+            if len(obs) == 0:
+                raise RefinementError("the model has no 3D points left to refine")
+            if net is not None:
+                # the first iteration starts from the keypoints, later ones from the reprojections
+                inp = obs.xy if it == 0 else obs.projected
+                starts = track_starts(obs.point_id)
+                refs = select_references(obs.depth / obs.focal, starts, settings.reference,
+                                         np.random.default_rng([seed, it]))
+                segments = build_segments(starts, refs, settings.max_views)
+                xy, _ = refine_observations(net, load_image, names, obs.image_id, inp, segments,
+                                            settings.device, settings.max_edge, settings.chunk_observations,
+                                            settings.batch_tracks, progress)
+                colmap.set_keypoints(rec, obs.image_id, obs.point2D_idx, xy)
+                shift = np.linalg.norm(xy - obs.xy, axis=1)
+                stat.update({"tracks": int(len(starts) - 1), "segments": int(len(segments.obs)),
+                             "refined_observations": int(len(obs)),
+                             "median_keypoint_shift_px": float(np.median(shift)),
+                             "mean_keypoint_shift_px": float(shift.mean())})
+            stat["before_ba"] = colmap.reconstruction_stats(rec)
+            added = removed = 0
+            with colmap.TopologyAdjuster(rec, db_path if settings.topology else None) as ta:
+                for _ in range(settings.ba_ta_rounds):
+                    colmap.bundle_adjust(rec, refine_poses=not fix_poses, refine_intrinsics=not fix_intrinsics,
+                                         max_iterations=settings.ba_max_iterations, num_threads=num_threads)
+                    if settings.topology:
+                        added += ta.complete_and_merge(settings.max_error)
+                    removed += ta.filter(settings.max_error, settings.min_tri_angle)
+            colmap.bundle_adjust(rec, refine_poses=not fix_poses, refine_intrinsics=not fix_intrinsics,
+                                 max_iterations=settings.ba_max_iterations, num_threads=num_threads)
+            if rec.num_points3D() == 0:
+                raise RefinementError(f"refinement iteration {it} left no 3D point within "
+                                      f"refine.max_error={settings.max_error} px")
+            stat.update({"ta_added_observations": int(added), "filtered_observations": int(removed),
+                         **colmap.reconstruction_stats(rec)})
+            colmap.replace_model(rec, out_dir / f"refined_iter{it}")
+        stat.update(stages.stages[f"refine_iter{it}"])
+        stat["seconds_per_1000_tracks"] = (stat["seconds"] / max(stat.get("tracks", rec.num_points3D()), 1) * 1000)
+        history.append(stat)
+        log.info("refinement %d: %d points, %d observations, reprojection error %.3f px (%.1f s)", it,
+                 stat["points"], stat["observations"], stat["mean_reprojection_error"], stat["seconds"])
+    return history
+
+
+class RefinementError(RuntimeError):
+    """Refinement that cannot go on (the message says why)."""

@@ -1,0 +1,233 @@
+"""Iterative refinement: segmentation, reference views, topology adjustment, the loop on a seeded
+synthetic scene against ground truth, and the three modes."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from dfsfm.data.synthetic import SyntheticConfig, generate
+from dfsfm.models.checkpoint import DEFAULT_CHECKPOINT, CheckpointError, load_refiner, save_refiner
+from dfsfm.models.refiner import build_refiner
+from dfsfm.sfm import colmap
+from dfsfm.sfm.pipeline import SfMError, run_sfm
+from dfsfm.sfm.refinement import build_segments, refine_observations, select_references, track_starts
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def sfm_config(**overrides):
+    overrides.setdefault("num_threads", 1)
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        return compose(config_name="sfm", overrides=[f"{k}={v}" for k, v in overrides.items()])
+
+
+# ---- segments and reference views ----------------------------------------------------------------
+@pytest.mark.parametrize("max_views", [2, 4, 16])
+def test_segments_cover_every_observation_once(max_views):
+    rng = np.random.default_rng(0)
+    lengths = rng.integers(2, 40, size=50)
+    point_id = np.repeat(np.arange(50) * 3 + 7, lengths)
+    starts = track_starts(point_id)
+    assert len(starts) == 51 and starts[-1] == len(point_id)
+    refs = select_references(rng.random(len(point_id)), starts, "median")
+    seg = build_segments(starts, refs, max_views)
+    assert seg.obs.shape[1] <= max_views and seg.num_tracks == 50
+    for t in range(50):
+        rows = seg.obs[seg.track == t]
+        assert (rows[:, 0] == refs[t]).all()  # every segment of a track shares its reference
+        queries = rows[:, 1:][rows[:, 1:] >= 0]
+        expect = sorted(set(range(starts[t], starts[t + 1])) - {refs[t]})
+        assert sorted(queries.tolist()) == expect  # each query exactly once
+        assert len(rows) == -(-(lengths[t] - 1) // (max_views - 1))  # as few segments as possible
+    with pytest.raises(ValueError, match="max_views=1"):
+        build_segments(starts, refs, 1)
+
+
+def test_reference_strategies():
+    scale = np.array([3.0, 1.0, 2.0, 9.0, 5.0, 4.0, 0.5])
+    starts = np.array([0, 3, 7])  # tracks [3, 1, 2] and [9, 5, 4, 0.5]
+    assert select_references(scale, starts, "median").tolist() == [2, 5]  # 2 of (1,2,3); 4 of (0.5,4,5,9)
+    assert select_references(scale, starts, "smallest").tolist() == [1, 6]
+    assert select_references(scale, starts, "largest").tolist() == [0, 3]
+    r = select_references(scale, starts, "random", np.random.default_rng(0))
+    assert 0 <= r[0] < 3 and 3 <= r[1] < 7
+    with pytest.raises(ValueError, match="refine.reference='middle'"):
+        select_references(scale, starts, "middle")
+
+
+def test_refiner_inference_moves_only_within_the_patch_and_handles_chunks():
+    torch.manual_seed(0)
+    net = build_refiner("cnn", dim=16, patch=9, search=3).eval()
+    rng = np.random.default_rng(1)
+    images = {f"{k}.png": (rng.random((60, 80, 3)) * 255).astype(np.uint8) for k in range(3)}
+    point_id = np.repeat(np.arange(20), 3)
+    image_id = np.tile(np.arange(1, 4), 20)
+    loc = rng.uniform(5, 55, size=(60, 2))
+    starts = track_starts(point_id)
+    seg = build_segments(starts, select_references(np.ones(60), starts), 2)  # two segments per track
+    names = {1: "0.png", 2: "1.png", 3: "2.png"}
+    one, var = refine_observations(net, images.__getitem__, names, image_id, loc, seg, progress=False)
+    chunked, _ = refine_observations(net, images.__getitem__, names, image_id, loc, seg, chunk_observations=7,
+                                     batch_tracks=3, progress=False)
+    np.testing.assert_allclose(one, chunked, atol=1e-4)  # chunks never split a track's candidates
+    d = np.abs(one - loc)
+    assert d.max() <= 4 + 1e-4  # within p // 2 of the input
+    refs = seg.obs[:, 0]
+    assert (var[refs] == 0).all() and (np.delete(var, refs) > 0).all()
+    # features computed at half size: refined locations come back in full-size pixels
+    half, _ = refine_observations(net, images.__getitem__, names, image_id, loc, seg, max_edge=40, progress=False)
+    assert np.abs(half - loc).max() <= 2 * 4 + 1 + 1e-4
+
+
+# ---- the loop on a synthetic scene ---------------------------------------------------------------
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    out = tmp_path_factory.mktemp("refine_scene") / "textured"
+    return generate(SyntheticConfig(out=str(out), seed=0, num_views=8, width=320, height=240,
+                                    orbit_arc_deg=100.0, megadepth=False, ply=False), progress=False)
+
+
+@pytest.fixture(scope="module")
+def coarse(scene, tmp_path_factory):
+    out = tmp_path_factory.mktemp("refine_runs") / "coarse"
+    summary = run_sfm(sfm_config(images=str(scene), output=str(out), **{"quantization.r": 4,
+                                                                        "refine.iterations": 0}), progress=False)
+    assert summary["coarse"]["registered_images"] == 8
+    return summary, out
+
+
+@pytest.fixture(scope="module")
+def random_ckpt(tmp_path_factory):
+    torch.manual_seed(0)
+    cfg = {"backbone": "cnn", "dim": 16, "patch": 9, "search": 3}
+    return save_refiner(build_refiner(**cfg).state_dict(), cfg, tmp_path_factory.mktemp("ckpt") / "random.pt")
+
+
+def refine_existing(scene, coarse, out, **overrides):
+    _, cdir = coarse
+    return run_sfm(sfm_config(images=str(scene), output=str(out), **{
+        "refine.input_model": str(cdir / "coarse"), "refine.database": str(cdir / "database.db"), **overrides}),
+        progress=False)
+
+
+def test_shipped_checkpoint_loads():
+    assert DEFAULT_CHECKPOINT.is_file() and DEFAULT_CHECKPOINT.stat().st_size <= 20 * 2 ** 20
+    net = load_refiner()
+    assert net.p == 15 and net.w == 7 and net.transformer is not None
+
+
+def test_refinement_lowers_reprojection_and_pose_error(scene, coarse, tmp_path):
+    """The shipped refiner on quantized matches (r = 4) of a scene it never saw in training."""
+    summary = refine_existing(scene, coarse, tmp_path / "refined", **{"refine.iterations": 2})
+    gt0, gt = summary["ground_truth_coarse"], summary["ground_truth"]
+    assert summary["final_model"] == "refined" and summary["unregistered"] == []
+    assert summary["refined"]["mean_reprojection_error"] < summary["coarse"]["mean_reprojection_error"]
+    assert gt["median_rotation_error_deg"] < gt0["median_rotation_error_deg"]
+    assert gt["auc"][5] > gt0["auc"][5]
+    its = summary["refinement"]
+    assert [h["iteration"] for h in its] == [0, 1]
+    for h in its:
+        assert h["refined_observations"] > 0 and h["seconds"] > 0 and h["peak_memory_mb"] > 0
+        assert (tmp_path / "refined" / f"refined_iter{h['iteration']}" / "points3D.bin").is_file()
+    assert (tmp_path / "refined" / "refined.ply").is_file()
+    assert summary["mode"] == "refine_model"
+
+
+def test_topology_adjustment_restores_removed_observations(coarse):
+    _, cdir = coarse
+    rec = colmap.read_reconstruction(cdir / "coarse")
+    before = rec.compute_num_observations()
+    removed = 0
+    for pid, p in list(rec.points3D.items()):
+        els = [(e.image_id, e.point2D_idx) for e in p.track.elements]
+        if len(els) >= 4 and removed < 100:
+            rec.delete_observation(*els[0])  # the point survives with the others
+            removed += 1
+    assert removed == 100 and rec.compute_num_observations() == before - 100
+    with colmap.TopologyAdjuster(rec, cdir / "database.db") as ta:
+        added = ta.complete_and_merge(4.0)
+    assert added >= 90 and rec.compute_num_observations() >= before - 10
+
+
+def test_bundle_adjustment_keeps_the_gauge_view(coarse):
+    _, cdir = coarse
+    rec = colmap.read_reconstruction(cdir / "coarse")
+    fixed, other = colmap.farthest_views(rec)
+    assert fixed != other
+    pose = rec.images[fixed].cam_from_world().matrix().copy()
+    moved = {i: rec.images[i].cam_from_world().matrix().copy() for i in rec.reg_image_ids()}
+    colmap.bundle_adjust(rec, max_iterations=20, num_threads=1)
+    np.testing.assert_allclose(rec.images[fixed].cam_from_world().matrix(), pose, atol=1e-12)
+    assert any(np.abs(rec.images[i].cam_from_world().matrix() - m).max() > 1e-9 for i, m in moved.items())
+
+
+@pytest.mark.parametrize("ablation", [{"refine.refiner": False}, {"refine.topology": False, "refine.search": 1,
+                                                                    "refine.max_views": 2,
+                                                                    "refine.reference": "random"},
+                                      {"refine.transformer": False}])
+def test_ablation_switches_run(scene, coarse, random_ckpt, tmp_path, ablation):
+    summary = refine_existing(scene, coarse, tmp_path / "ablation",
+                              **{"refine.iterations": 1, "refine.ckpt": str(random_ckpt), **ablation})
+    (h,) = summary["refinement"]
+    assert h["points"] > 100
+    if ablation.get("refine.refiner") is False:
+        assert "refined_observations" not in h
+    if ablation.get("refine.topology") is False:
+        assert h["ta_added_observations"] == 0
+
+
+def test_refine_an_existing_model_without_database(scene, coarse, random_ckpt, tmp_path, caplog):
+    """Mode (b): e.g. a model made elsewhere (here: the coarse model), no database -> filter-only TA."""
+    _, cdir = coarse
+    summary = run_sfm(sfm_config(images=str(scene), output=str(tmp_path / "b"), **{
+        "refine.input_model": str(cdir / "coarse"), "refine.iterations": 1, "refine.ckpt": str(random_ckpt)}),
+        progress=False)
+    assert summary["mode"] == "refine_model" and summary["refinement"][0]["ta_added_observations"] == 0
+    assert "refine.database is not set" in caplog.text
+    with pytest.raises(SfMError, match="refine.input_model=.*/nowhere"):
+        run_sfm(sfm_config(images=str(scene), output=str(tmp_path / "x"), **{
+            "refine.input_model": str(tmp_path / "nowhere"), "refine.ckpt": str(random_ckpt)}), progress=False)
+
+
+def test_known_poses_mode_keeps_poses_fixed(scene, random_ckpt, tmp_path):
+    """Mode (c), the ETH3D triangulation protocol: poses and intrinsics from the scene folder."""
+    summary = run_sfm(sfm_config(images=str(scene), output=str(tmp_path / "c"), **{
+        "mapping.mapper": "known_poses", "quantization.r": 4, "refine.iterations": 1,
+        "refine.ckpt": str(random_ckpt)}), progress=False)
+    assert summary["mode"] == "known_poses" and summary["coarse"]["points"] > 100
+    gt0, gt = summary["ground_truth_coarse"], summary["ground_truth"]
+    assert gt0["max_rotation_error_deg"] < 1e-6 and gt["max_rotation_error_deg"] < 1e-6
+    assert gt["median_focal_error_pct"] < 1e-6
+    rec = colmap.read_reconstruction(tmp_path / "c" / "refined")
+    assert rec.num_points3D() > 100 and all(c.model.name == "PINHOLE" for c in rec.cameras.values())
+
+
+@pytest.mark.parametrize("override,message", [
+    ({"refine.reference": "middle"}, "refine.reference='middle'"),
+    ({"refine.max_views": 1}, "refine.max_views=1"),
+    ({"refine.iterations": -1}, "refine.iterations=-1"),
+    ({"refine.device": "tpu"}, "refine.device='tpu'"),
+    ({"refine.ckpt": "/nonexistent/refiner.pt"}, "refine.ckpt=/nonexistent/refiner.pt: no such checkpoint"),
+])
+def test_bad_refine_options(scene, tmp_path, override, message):
+    with pytest.raises(SfMError, match=message.replace(".", r"\.")):
+        run_sfm(sfm_config(images=str(scene), output=str(tmp_path / "o"), **override), progress=False)
+
+
+def test_search_must_fit_the_patch(scene, random_ckpt, tmp_path):
+    with pytest.raises(SfMError, match="refine.search=11"):
+        run_sfm(sfm_config(images=str(scene), output=str(tmp_path / "o"),
+                           **{"refine.ckpt": str(random_ckpt), "refine.search": 11}), progress=False)
+
+
+def test_checkpoint_errors(tmp_path):
+    bad = tmp_path / "bad.pt"
+    torch.save({"weights": 1}, bad)
+    with pytest.raises(CheckpointError, match="no net_config"):
+        load_refiner(bad)
+    bad.write_text("not torch")
+    with pytest.raises(CheckpointError, match="not a readable torch checkpoint"):
+        load_refiner(bad, option="refine.ckpt")
