@@ -36,7 +36,7 @@ def tiny(tmp_path_factory):
 def test_evaluate_tiny_synthetic(tiny):
     base, _, results = tiny
     (row,) = results["units"]
-    assert row["method"] == "dfsfm_coarse" and row["id"] == "textured" and row["status"] == "ok"
+    assert row["method"] == "dfsfm_refined" and row["id"] == "textured" and row["status"] == "ok"
     assert row["registered"] >= 3 and row["points"] > 20
     auc = row["auc"]
     assert list(auc) == ["1.0", "3.0", "5.0", "10.0", "20.0"]
@@ -49,15 +49,21 @@ def test_evaluate_tiny_synthetic(tiny):
     assert 0 < tri["accuracy"]["0.01"] <= 100 and 0 < tri["completeness"]["0.01"] <= 100
     assert tri["accuracy"]["0.002"] <= tri["accuracy"]["0.005"] <= tri["accuracy"]["0.01"]
     assert row["seconds"]["matching"] > 0 and row["seconds_total"] >= row["seconds"]["matching"]
+    assert row["seconds"]["refine_iter1"] > 0
+    # the metric per refinement iteration: the coarse model, then each iteration; the last is the model
+    assert [it["iteration"] for it in row["per_iteration"]] == [0, 1, 2]
+    assert row["per_iteration"][-1]["auc"] == auc
     report = base / "report"
-    scene = json.loads((report / "scenes" / "dfsfm_coarse" / "textured.json").read_text())
+    scene = json.loads((report / "scenes" / "dfsfm_refined" / "textured.json").read_text())
     assert scene["auc"] == auc and scene["run_dir"] == row["run_dir"]
     md = (report / "summary.md").read_text()
-    assert "| dfsfm_coarse | 1 | 0 |" in md and "AUC@5°" in md and "acc@0.5%" in md
+    assert "| dfsfm_refined | 1 | 0 |" in md and "AUC@5°" in md and "acc@0.5%" in md
+    assert "per refinement iteration" in md and "| dfsfm_refined | 2 |" in md
+    assert (report / "auc_vs_iteration.png").stat().st_size > 1000
     rows = list(csv.reader((report / "per_scene.csv").open()))
     assert rows[0][:3] == ["method", "scene", "bag"] and len(rows) == 2
     assert (report / "summary.csv").is_file() and (report / "auc_vs_threshold.png").stat().st_size > 1000
-    assert json.loads((report / "results.json").read_text())["summary"]["dfsfm_coarse"]["units"] == 1
+    assert json.loads((report / "results.json").read_text())["summary"]["dfsfm_refined"]["units"] == 1
 
 
 def test_rerun_reuses_finished_runs_and_config_changes_rerun(tiny, tmp_path):
@@ -84,8 +90,8 @@ def test_method_overrides():
         method_config(cfg, ["quantisation.r=2"], method="typo")
     with pytest.raises(EvalError, match="matcher=nope.*choices"):
         method_config(cfg, ["matcher=nope"])
-    with pytest.raises(EvalError, match=r"methods.bad: refine.iterations=3"):
-        evaluate(eval_config(["methods=baselines", "+methods.bad=['refine.iterations=3']"]), progress=False)
+    with pytest.raises(EvalError, match=r"methods.bad: refine.iterations=-1"):
+        evaluate(eval_config(["methods=baselines", "+methods.bad=['refine.iterations=-1']"]), progress=False)
 
 
 def test_experiment_configs_compose():
@@ -93,9 +99,14 @@ def test_experiment_configs_compose():
     assert exp.dataset.name == "eth3d" and list(exp.methods) == ["r8", "r4", "r2"]
     assert [method_config(exp, v).quantization.r for v in exp.methods.values()] == [8, 4, 2]
     assert eval_config(["experiment=ablation_quantization", "dataset=synthetic"]).dataset.name == "synthetic"
-    coarse = eval_config(["experiment=ablation_coarse_only"])
-    assert list(coarse.methods) == ["no_refine"]
-    assert list(eval_config(["experiment=baselines"]).methods) == ["sift", "aliked_lightglue", "dfsfm_coarse"]
+    iters = eval_config(["experiment=ablation_iterations"])
+    assert [method_config(iters, v).refine.iterations for v in iters.methods.values()] == [0, 1, 2, 3]
+    design = eval_config(["experiment=ablation_refinement"])
+    cfgs = {k: method_config(design, v) for k, v in design.methods.items()}
+    assert not cfgs["no_refiner"].refine.refiner and cfgs["no_search"].refine.search == 1
+    assert not cfgs["no_topology"].refine.topology and cfgs["views4"].refine.max_views == 4
+    assert list(eval_config(["experiment=baselines"]).methods) == ["sift", "aliked_lightglue", "dfsfm_coarse",
+                                                                   "dfsfm_refined"]
     for name in ("scene_folder", "texture_poor", "eth3d", "imc", "synthetic"):
         assert eval_config([f"dataset={name}"]).dataset.name == name
 

@@ -1,5 +1,6 @@
 # @package _global_
-# Paper ablation (1), quantization ratio: ETH3D triangulation accuracy / completeness at r = 8, 4, 2.
+# Paper ablation (1), quantization ratio: ETH3D triangulation accuracy / completeness at r = 8, 4, 2
+# (each refined twice).
 #   python eval.py experiment=ablation_quantization dataset.root=/path/to/eth3d
 #   python eval.py experiment=ablation_quantization dataset=synthetic   # same rows, synthetic scenes
 defaults:

@@ -50,7 +50,7 @@ CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 # Keys of the eval config that are not options of an SfM run (left out of the run's cache key).
 EVAL_ONLY_KEYS = ("dataset", "methods", "benchmark", "output", "images", "demo", "verbose", "num_threads",
                   "task", "tracks")
-KEY_VERSION = 1  # bump when the way a run is made changes without a config change
+KEY_VERSION = 2  # bump when the way a run is made changes without a config change
 
 
 class EvalError(RuntimeError):
@@ -96,7 +96,14 @@ def run_key(sfm_cfg: DictConfig, unit: EvalUnit) -> str:
         opts.pop(k, None)
     images = [(n, file_sha1(unit.image_paths[n])) for n in unit.names]
     intr = None if unit.intrinsics is None else [np.round(unit.intrinsics[n], 9).tolist() for n in unit.names]
-    blob = json.dumps({"v": KEY_VERSION, "sfm": opts, "images": images,
+    refine = opts.get("refine", {})
+    weights = None
+    if refine.get("iterations") and refine.get("refiner", True):  # the refiner's weights, by content
+        from ..models.checkpoint import DEFAULT_CHECKPOINT
+
+        ckpt = Path(str(refine.get("ckpt") or DEFAULT_CHECKPOINT)).expanduser()
+        weights = file_sha1(ckpt) if ckpt.is_file() else str(ckpt)
+    blob = json.dumps({"v": KEY_VERSION, "sfm": opts, "images": images, "refiner_weights": weights,
                        "intrinsics": intr if opts.get("camera", {}).get("known_intrinsics") else None},
                       sort_keys=True, default=str)
     return hashlib.sha1(blob.encode()).hexdigest()
@@ -152,11 +159,14 @@ def unit_metrics(unit: EvalUnit, result: RunResult, auc_thresholds, gt_cache: di
     from .poses import pairwise_pose_errors, pose_auc, registration_rate
     from .triangulation import accuracy_completeness, cloud_extent, umeyama
 
-    model = read_model(result.run_dir / "coarse") if result.status == "ok" else None
-    est = {}
-    if model is not None:
-        est = {im.name: im.cam_from_world for im in model.images.values()
-               if im.cam_from_world is not None and im.name in unit.gt_poses}
+    final = (result.summary or {}).get("final_model", "coarse")
+    model = read_model(result.run_dir / final) if result.status == "ok" else None
+
+    def registered(m):
+        return {im.name: im.cam_from_world for im in m.images.values()
+                if im.cam_from_world is not None and im.name in unit.gt_poses}
+
+    est = registered(model) if model is not None else {}
     err = pairwise_pose_errors(unit.gt_poses, est)
     out = {
         "scene": unit.scene, "bag": unit.bag, "images": len(unit.names), "status": result.status,
@@ -166,6 +176,14 @@ def unit_metrics(unit: EvalUnit, result: RunResult, auc_thresholds, gt_cache: di
         "pair_errors_deg": [_finite_or_none(e) for e in err["max"]],
         "points": len(model.points3D) if model is not None else 0,
     }
+    # the metric per refinement iteration (0: the coarse model)
+    iters = []
+    if result.status == "ok":
+        folders = ["coarse"] + [f"refined_iter{h['iteration']}" for h in (result.summary or {}).get("refinement", [])]
+        for k, folder in enumerate(folders):
+            e = pairwise_pose_errors(unit.gt_poses, registered(read_model(result.run_dir / folder)))
+            iters.append({"iteration": k, "auc": {str(t): v for t, v in pose_auc(e["max"], auc_thresholds).items()}})
+    out["per_iteration"] = iters
     stages = (result.summary or {}).get("stages", {})
     out["seconds"] = {k: float(v["seconds"]) for k, v in stages.items()}
     out["seconds_total"] = float(sum(out["seconds"].values()))

@@ -37,6 +37,12 @@ def summarize(rows: list[dict], methods: list[str]) -> dict:
             for kind in ("accuracy", "completeness"):
                 s[kind] = {t: float(np.mean([x[kind][t] for x in tri if t in x[kind]])) for t in labels}
             s["triangulation_relative"] = tri[0]["relative"]
+        # mean AUC per refinement iteration (0: coarse), over the units that reached it
+        n_iter = max((len(r.get("per_iteration", [])) for r in rs), default=0)
+        if n_iter > 1:
+            s["auc_per_iteration"] = [
+                {t: float(np.mean([r["per_iteration"][k]["auc"][t] if len(r.get("per_iteration", [])) > k else 0.0
+                                   for r in rs])) for t in rs[0]["auc"]} for k in range(n_iter)]
         stages = sorted({k for r in rs for k in r["seconds"]})
         s["seconds"] = {k: float(np.mean([r["seconds"].get(k, 0.0) for r in rs])) for k in stages}
         s["seconds_total"] = float(np.mean([r["seconds_total"] for r in rs]))
@@ -72,6 +78,19 @@ def summary_table(results: dict) -> list[list[str]]:
         row += [f"{s.get('completeness', {}).get(t, float('nan')):.2f}" for t in tri_labels]
         row += [f"{s['points']:.0f}", f"{s['seconds_total']:.1f}"]
         table.append(row)
+    return table
+
+
+def iteration_table(results: dict) -> list[list[str]]:
+    """Mean pose AUC per refinement iteration of the refined methods (empty when none)."""
+    series = {m: s["auc_per_iteration"] for m, s in results["summary"].items() if "auc_per_iteration" in s}
+    if not series:
+        return []
+    ts = list(next(iter(series.values()))[0])
+    table = [["method", "iteration"] + [f"AUC@{float(t):g}°" for t in ts]]
+    for m, per in series.items():
+        for k, a in enumerate(per):
+            table.append([m, str(k)] + [f"{a[t]:.1f}" for t in ts])
     return table
 
 
@@ -167,17 +186,54 @@ def plot_auc_vs_threshold(results: dict, path: Path, max_threshold: float = 20.0
     return True
 
 
+def plot_auc_vs_iteration(results: dict, path: Path) -> bool:
+    """Mean pose AUC per refinement iteration (0 = coarse model), one line per method and
+    threshold; False when matplotlib is missing or no method was refined."""
+    series = {m: s["auc_per_iteration"] for m, s in results["summary"].items() if "auc_per_iteration" in s}
+    if not series:
+        return False
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    for m, per in series.items():
+        for t in per[0]:
+            ax.plot(range(len(per)), [p[t] for p in per], marker="o", label=f"{m} AUC@{float(t):g}°")
+    ax.set_xlabel("refinement iteration (0: coarse)")
+    ax.set_ylabel("pose AUC (%)")
+    ax.set_ylim(0, 100)
+    ax.set_xticks(range(max(len(p) for p in series.values())))
+    ax.set_title(f"pose AUC per refinement iteration, {results['dataset']}")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    tmp = path.with_name(".tmp-" + path.name)
+    fig.savefig(tmp, format="png")
+    plt.close(fig)
+    os.replace(tmp, path)
+    return True
+
+
 def write_report(results: dict, folder: Path, plots: bool = True) -> dict[str, str]:
     """Write summary.md, summary.csv, per_scene.csv, results.json (+ the plot) into `folder`."""
     folder = Path(folder)
     files = {}
     summ, units = summary_table(results), per_unit_table(results)
-    md = (f"# {results['dataset']}\n\n" + markdown(summ) + "\n\n## per scene\n\n" + markdown(units) + "\n")
+    md = f"# {results['dataset']}\n\n" + markdown(summ) + "\n"
+    it = iteration_table(results)
+    if it:
+        md += "\n## per refinement iteration (0: coarse)\n\n" + markdown(it) + "\n"
+    md += "\n## per scene\n\n" + markdown(units) + "\n"
     for name, text in (("summary.md", md), ("summary.csv", _csv(summ)), ("per_scene.csv", per_unit_csv(results))):
         _atomic_text(folder / name, text)
         files[name] = str(folder / name)
     if plots and plot_auc_vs_threshold(results, folder / "auc_vs_threshold.png"):
         files["auc_vs_threshold.png"] = str(folder / "auc_vs_threshold.png")
+    if plots and plot_auc_vs_iteration(results, folder / "auc_vs_iteration.png"):
+        files["auc_vs_iteration.png"] = str(folder / "auc_vs_iteration.png")
     files["results.json"] = str(folder / "results.json")
     _atomic_text(folder / "results.json", json.dumps({**results, "files": files}, indent=2))
     return files
@@ -186,7 +242,12 @@ def write_report(results: dict, folder: Path, plots: bool = True) -> dict[str, s
 def print_results(results: dict) -> None:
     print(markdown(summary_table(results)))
     print()
+    it = iteration_table(results)
+    if it:
+        print(markdown(it))
+        print()
     print(markdown(per_unit_table(results)))
     print(f"\nreport: {results['report_dir']} (summary.md, summary.csv, per_scene.csv, "
-          f"{'auc_vs_threshold.png, ' if 'auc_vs_threshold.png' in results.get('files', {}) else ''}"
-          f"scenes/, results.json)")
+          + "".join(f"{f}, " for f in ("auc_vs_threshold.png", "auc_vs_iteration.png")
+                    if f in results.get("files", {}))
+          + "scenes/, results.json)")

@@ -1,3 +1,4 @@
-# One row: the detector-free pipeline with the default matcher (conf/sfm.yaml).
+# One row: the detector-free pipeline with the default matcher and refiner (conf/sfm.yaml); its
+# coarse model is iteration 0 of the per-iteration table.
 # Each entry: name -> list of overrides applied on top of the sfm options (group=option, key=value).
-dfsfm_coarse: [refine.iterations=0]
+dfsfm_refined: []
