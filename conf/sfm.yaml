@@ -55,7 +55,7 @@ refine:                 # iterative refinement: multi-view track refinement + bu
   ba_max_iterations: 100
   max_edge: 1024        # refiner features at most this many pixels on the longest side (0: full size)
   chunk_observations: 16384  # observations whose feature patches are held in memory at once
-  batch_tracks: 512     # track segments per refiner forward pass
+  batch_tracks: 128     # track segments per refiner forward pass (memory: ~3 MB per segment of 16 views)
   # ablations
   refiner: true         # false: bundle / topology adjustment only
   transformer: true     # false: correlate the backbone features directly

@@ -129,6 +129,9 @@ class LinearAttention(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(2 * dim, 2 * dim, bias=False), nn.ReLU(inplace=True),
                                  nn.Linear(2 * dim, dim, bias=False))
         self.norm1, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        # the residual branch starts at zero: an untrained transformer passes the backbone features
+        # through unchanged, so correlation heatmaps carry a learning signal from the first step
+        nn.init.zeros_(self.norm2.weight)
 
     def forward(self, x: torch.Tensor, source: torch.Tensor, source_mask: torch.Tensor | None = None):
         h = self.heads

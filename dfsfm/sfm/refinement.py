@@ -152,11 +152,11 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
             if patches is None:
                 patches = feats.new_zeros(len(slots), p, p, feats.shape[1])
             patches[torch.as_tensor(sel, device=device)] = pt
-        # back to (S, V, ...) layout, padding views zero
+        # per batch of segments, the (S, V, p, p, C) layout with zero padding views
         S, V = seg.shape
-        full = patches.new_zeros(S * V, p, p, patches.shape[-1])
-        full[torch.as_tensor(slots, device=device)] = patches
-        full = full.reshape(S, V, p, p, -1)
+        slot_of = np.full(S * V, -1, np.int64)
+        slot_of[slots] = np.arange(len(slots))
+        slot_of = torch.as_tensor(slot_of.reshape(S, V), device=device)
         loc_full = np.zeros((S * V, 2))
         loc_full[slots] = loc_scaled
         scale_full = np.ones(S * V)
@@ -166,7 +166,9 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
         valid_t = torch.as_tensor(valid, device=device)
         cand_mean, cand_var, offsets = [], [], None
         for b0 in range(0, S, batch_tracks):
-            out = net.match(full[b0:b0 + batch_tracks], loc_t[b0:b0 + batch_tracks], valid_t[b0:b0 + batch_tracks])
+            idx = slot_of[b0:b0 + batch_tracks]
+            batch = patches[idx.clamp_min(0)] * (idx >= 0)[..., None, None, None]
+            out = net.match(batch, loc_t[b0:b0 + batch_tracks], valid_t[b0:b0 + batch_tracks])
             cand_mean.append(out.candidate_mean.cpu())
             cand_var.append(out.candidate_variance.cpu())
             offsets = out.candidate_offsets.cpu()
