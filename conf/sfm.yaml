@@ -6,7 +6,7 @@ defaults:
   - _self_
 
 images: null            # a folder of images, or a scene folder (images/ inside)
-output: outputs/sfm     # run folder: cache/, database.db, coarse/, coarse.ply, summary.json
+output: outputs/sfm     # run folder: cache/, database.db, coarse/, refined_iter<k>/, refined/, *.ply, summary.json
 seed: 0
 num_threads: -1         # COLMAP threads (-1: all cores)
 verbose: false          # COLMAP's own log

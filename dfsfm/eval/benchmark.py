@@ -127,7 +127,8 @@ def run_unit(sfm_cfg: DictConfig, unit: EvalUnit, run_dir: Path, key: str, progr
         if rec.get("key") == key and rec.get("status") in ("ok", "failed"):
             summ = run_dir / "summary.json"
             summary = json.loads(summ.read_text()) if summ.is_file() else None
-            if rec["status"] == "failed" or (summary is not None and (run_dir / "coarse").is_dir()):
+            final = (summary or {}).get("final_model", "coarse")
+            if rec["status"] == "failed" or (summary is not None and (run_dir / final).is_dir()):
                 return RunResult(run_dir, key, rec["status"], rec.get("error"), summary, True)
     scene_dir = materialize(unit, run_dir.parents[1] / "_inputs" / (unit.bag or "all"))
     cfg = OmegaConf.create(OmegaConf.to_container(sfm_cfg, resolve=True))

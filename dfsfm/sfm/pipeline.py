@@ -1,4 +1,5 @@
-"""The coarse SfM task: images -> pairs -> detector-free matches -> quantized keypoints -> COLMAP.
+"""The SfM task: images -> pairs -> detector-free matches -> quantized keypoints -> COLMAP coarse
+model -> iterative refinement (dfsfm/sfm/refinement.py).
 
 `run_sfm(cfg)` is what `sfm.py` calls (tests call it with a composed config). Outputs in
 `cfg.output`:
@@ -9,7 +10,9 @@ database.db            COLMAP database of the quantized keypoints and matches
 coarse/                the largest coarse model (COLMAP binary)
 coarse_models/<k>/     every model COLMAP returned (when there is more than one)
 coarse.ply             its points
-summary.json           counts, errors, time and peak memory per stage
+refined_iter<k>/       the model after refinement iteration k
+refined/, refined.ply  the final refined model and its points
+summary.json           counts, errors, time and peak memory per stage and per refinement iteration
 ```
 """
 
@@ -442,8 +445,9 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
         summary["ground_truth_coarse"] = gt
 
     final = coarse
-    for old in out.glob("refined_iter*"):  # a rerun with fewer iterations leaves no stale models
+    for old in [*out.glob("refined_iter*"), out / "refined"]:  # no stale models from an earlier run
         shutil.rmtree(old, ignore_errors=True)
+    (out / "refined.ply").unlink(missing_ok=True)
     if settings.iterations:
         rec = colmap.read_reconstruction(out / "coarse")
         try:
@@ -461,8 +465,6 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
         summary["refinement"] = history
         summary["refined"] = colmap.reconstruction_stats(rec)
         final = rec
-    else:
-        shutil.rmtree(out / "refined", ignore_errors=True)
     registered = {final.images[i].name for i in final.reg_image_ids()}
     summary["final_model"] = "refined" if settings.iterations else "coarse"
     summary["unregistered"] = [n for n in images.names if n not in registered]

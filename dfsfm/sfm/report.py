@@ -69,9 +69,9 @@ def print_summary(summary: dict, cfg=None) -> None:
     if summary.get("unregistered"):
         lines.append(f"unregistered {', '.join(summary['unregistered'])}")
     if summary.get("ground_truth_coarse") and summary.get("refinement"):
-        lines += _gt_lines(summary["ground_truth_coarse"], "vs GT coarse")
+        lines += _gt_lines(summary["ground_truth_coarse"], "GT, coarse")
     if summary.get("ground_truth"):
-        lines += _gt_lines(summary["ground_truth"], "vs GT" if not summary.get("refinement") else "vs GT final")
+        lines += _gt_lines(summary["ground_truth"], "vs GT" if not summary.get("refinement") else "GT, final")
     final = summary.get("final_model", "coarse")
     lines.append(f"output      {summary['output']}/{final} (COLMAP), {final}.ply, summary.json")
     print("\n".join(lines))
