@@ -36,7 +36,7 @@ def tiny(tmp_path_factory):
 def test_evaluate_tiny_synthetic(tiny):
     base, _, results = tiny
     (row,) = results["units"]
-    assert row["method"] == "dfsfm_refined" and row["id"] == "textured" and row["status"] == "ok"
+    assert row["method"] == "dfsfm" and row["id"] == "textured" and row["status"] == "ok"
     assert row["registered"] >= 3 and row["points"] > 20
     auc = row["auc"]
     assert list(auc) == ["1.0", "3.0", "5.0", "10.0", "20.0"]
@@ -54,16 +54,16 @@ def test_evaluate_tiny_synthetic(tiny):
     assert [it["iteration"] for it in row["per_iteration"]] == [0, 1, 2]
     assert row["per_iteration"][-1]["auc"] == auc
     report = base / "report"
-    scene = json.loads((report / "scenes" / "dfsfm_refined" / "textured.json").read_text())
+    scene = json.loads((report / "scenes" / "dfsfm" / "textured.json").read_text())
     assert scene["auc"] == auc and scene["run_dir"] == row["run_dir"]
     md = (report / "summary.md").read_text()
-    assert "| dfsfm_refined | 1 | 0 |" in md and "AUC@5°" in md and "acc@0.5%" in md
-    assert "per refinement iteration" in md and "| dfsfm_refined | 2 |" in md
+    assert "| dfsfm | 1 | 0 |" in md and "AUC@5°" in md and "acc@0.5%" in md
+    assert "per refinement iteration" in md and "| dfsfm | 2 |" in md
     assert (report / "auc_vs_iteration.png").stat().st_size > 1000
     rows = list(csv.reader((report / "per_scene.csv").open()))
     assert rows[0][:3] == ["method", "scene", "bag"] and len(rows) == 2
     assert (report / "summary.csv").is_file() and (report / "auc_vs_threshold.png").stat().st_size > 1000
-    assert json.loads((report / "results.json").read_text())["summary"]["dfsfm_refined"]["units"] == 1
+    assert json.loads((report / "results.json").read_text())["summary"]["dfsfm"]["units"] == 1
 
 
 def test_rerun_reuses_finished_runs_and_config_changes_rerun(tiny, tmp_path):
@@ -76,8 +76,8 @@ def test_rerun_reuses_finished_runs_and_config_changes_rerun(tiny, tmp_path):
     from dfsfm.eval.benchmark import run_key
     from dfsfm.eval.datasets import load_units
     (unit,) = load_units(other.dataset, progress=False)
-    assert run_key(method_config(other, ["refine.iterations=0"]), unit)[:12] not in row["run_dir"]
-    assert run_key(method_config(eval_config(overrides), ["refine.iterations=0"]), unit)[:12] in row["run_dir"]
+    assert run_key(method_config(other, []), unit)[:12] not in row["run_dir"]
+    assert run_key(method_config(eval_config(overrides), []), unit)[:12] in row["run_dir"]
     with pytest.raises(EvalError, match="benchmark.only: 'kitchen' is not a scene or bag"):
         evaluate(eval_config(overrides + ["benchmark.only=kitchen"]), progress=False)
 
@@ -143,6 +143,6 @@ def test_multirun_two_values(tiny, tmp_path):
         (row,) = results["units"]
         summary = json.loads((Path(row["run_dir"]) / "summary.json").read_text())
         rs.append(summary["matches"]["quantization_r"])
-        assert "| dfsfm_coarse |" in (tmp_path / "out" / "multirun" / job / "summary.md").read_text()
+        assert "| dfsfm |" in (tmp_path / "out" / "multirun" / job / "summary.md").read_text()
     assert rs == [8, 4]
-    assert "| dfsfm_coarse |" in res.stdout
+    assert "| dfsfm |" in res.stdout
