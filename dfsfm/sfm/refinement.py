@@ -164,17 +164,25 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
         scale_full = scale_full.reshape(S, V)
         loc_t = torch.as_tensor(loc_full.reshape(S, V, 2), dtype=torch.float32, device=device)
         valid_t = torch.as_tensor(valid, device=device)
-        cand_mean, cand_var, offsets = [], [], None
+        # batches of segments of similar length, each cut to its longest: short tracks (most of
+        # them) are not padded to the longest track of the chunk
+        K = net.w * net.w
+        cand_mean = torch.zeros(S, K, max(V - 1, 1), 2, dtype=torch.float64)
+        cand_var = torch.zeros(S, K, max(V - 1, 1), dtype=torch.float64)
+        lengths = valid.sum(1)
+        order = np.argsort(lengths, kind="stable")
+        offsets = None
         for b0 in range(0, S, batch_tracks):
-            idx = slot_of[b0:b0 + batch_tracks]
+            sel = order[b0:b0 + batch_tracks]
+            vb = int(lengths[sel].max())
+            sel_t = torch.as_tensor(sel, device=device)
+            idx = slot_of[sel_t, :vb]
             batch = patches[idx.clamp_min(0)] * (idx >= 0)[..., None, None, None]
-            out = net.match(batch, loc_t[b0:b0 + batch_tracks], valid_t[b0:b0 + batch_tracks])
-            cand_mean.append(out.candidate_mean.cpu())
-            cand_var.append(out.candidate_variance.cpu())
+            out = net.match(batch, loc_t[sel_t, :vb], valid_t[sel_t, :vb])
+            cand_mean[sel, :, :vb - 1] = out.candidate_mean.cpu().double()
+            cand_var[sel, :, :vb - 1] = out.candidate_variance.cpu().double()
             offsets = out.candidate_offsets.cpu()
-            bar.update(int(valid[b0:b0 + batch_tracks].sum()))
-        cand_mean = torch.cat(cand_mean).double()  # (S, K, Q, 2)
-        cand_var = torch.cat(cand_var).double()  # (S, K, Q)
+            bar.update(int(lengths[sel].sum()))
         # the reference candidate of a track: smallest variance summed over all its segments
         track = torch.as_tensor(segments.track[s0:s1] - segments.track[s0])
         n_tracks = int(track.max()) + 1
