@@ -5,19 +5,12 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 import pytest
-from hydra import compose, initialize_config_dir
+from helpers import sfm_config as cfg
 from PIL import Image
 
 from dfsfm.sfm.colmap import camera_to_colmap
 from dfsfm.geometry import Camera
 from dfsfm.sfm.pipeline import ImageSet, SfMError, build_cameras, focal_warnings
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def cfg(**overrides):
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        return compose(config_name="sfm", overrides=[f"{k}={v}" for k, v in overrides.items()])
 
 
 def write(path: Path, size, focal_35mm=None, model=None):

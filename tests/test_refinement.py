@@ -1,12 +1,10 @@
 """Iterative refinement: segmentation, reference views, topology adjustment, the loop on a seeded
 synthetic scene against ground truth, and the three modes."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
+from helpers import sfm_config
 
 from dfsfm.data.synthetic import SyntheticConfig, generate
 from dfsfm.models.checkpoint import DEFAULT_CHECKPOINT, CheckpointError, load_refiner, save_refiner
@@ -14,14 +12,6 @@ from dfsfm.models.refiner import build_refiner
 from dfsfm.sfm import colmap
 from dfsfm.sfm.pipeline import SfMError, run_sfm
 from dfsfm.sfm.refinement import build_segments, refine_observations, select_references, track_starts
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def sfm_config(**overrides):
-    overrides.setdefault("num_threads", 1)
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        return compose(config_name="sfm", overrides=[f"{k}={v}" for k, v in overrides.items()])
 
 
 # ---- segments and reference views ----------------------------------------------------------------

@@ -9,8 +9,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from hydra import compose, initialize_config_dir
 
+import helpers
 from dfsfm.data.scene import read_scene
 from dfsfm.data.synthetic import SyntheticConfig, generate
 from dfsfm.eval.poses import pairwise_pose_errors
@@ -21,11 +21,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def sfm_config(**overrides):
-    overrides.setdefault("num_threads", 1)  # COLMAP is deterministic for a seed with one thread
     overrides.setdefault("refine.iterations", 0)  # the coarse stage (refinement: test_refinement.py)
-    args = [f"{k}={v}" for k, v in overrides.items()]
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        return compose(config_name="sfm", overrides=args)
+    return helpers.sfm_config(**overrides)
 
 
 @pytest.fixture(scope="module")

@@ -181,9 +181,10 @@ def unit_metrics(unit: EvalUnit, result: RunResult, auc_thresholds, gt_cache: di
     iters = []
     if result.status == "ok":
         folders = ["coarse"] + [f"refined_iter{h['iteration']}" for h in (result.summary or {}).get("refinement", [])]
-        for k, folder in enumerate(folders):
+        for k, folder in enumerate(folders[:-1]):
             e = pairwise_pose_errors(unit.gt_poses, registered(read_model(result.run_dir / folder)))
             iters.append({"iteration": k, "auc": {str(t): v for t, v in pose_auc(e["max"], auc_thresholds).items()}})
+        iters.append({"iteration": len(folders) - 1, "auc": out["auc"]})  # the last is the final model
     out["per_iteration"] = iters
     stages = (result.summary or {}).get("stages", {})
     out["seconds"] = {k: float(v["seconds"]) for k, v in stages.items()}

@@ -150,15 +150,32 @@ def per_unit_csv(results: dict) -> str:
     return _csv([[str(c) for c in row] for row in table])
 
 
-def plot_auc_vs_threshold(results: dict, path: Path, max_threshold: float = 20.0) -> bool:
-    """Mean pose AUC over units against the threshold (1..max°), one curve per method; False when
-    matplotlib is not installed."""
+def _pyplot():
+    """matplotlib.pyplot on the Agg backend, or None (with a warning) when it is not installed."""
     try:
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
         log.warning("matplotlib is not installed: no plots (pip install matplotlib==3.11.2)")
+        return None
+    return plt
+
+
+def _save(plt, fig, path: Path) -> None:
+    """Write `fig` to `path` as PNG atomically and close it."""
+    fig.tight_layout()
+    tmp = path.with_name(".tmp-" + path.name)
+    fig.savefig(tmp, format="png")
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def plot_auc_vs_threshold(results: dict, path: Path, max_threshold: float = 20.0) -> bool:
+    """Mean pose AUC over units against the threshold (1..max°), one curve per method; False when
+    matplotlib is not installed."""
+    plt = _pyplot()
+    if plt is None:
         return False
     from .poses import pose_auc
 
@@ -178,11 +195,7 @@ def plot_auc_vs_threshold(results: dict, path: Path, max_threshold: float = 20.0
     ax.set_title(f"pose AUC vs threshold, {results['dataset']}")
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    tmp = path.with_name(".tmp-" + path.name)
-    fig.savefig(tmp, format="png")
-    plt.close(fig)
-    os.replace(tmp, path)
+    _save(plt, fig, path)
     return True
 
 
@@ -192,11 +205,8 @@ def plot_auc_vs_iteration(results: dict, path: Path) -> bool:
     series = {m: s["auc_per_iteration"] for m, s in results["summary"].items() if "auc_per_iteration" in s}
     if not series:
         return False
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
+    plt = _pyplot()
+    if plt is None:
         return False
     fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
     for m, per in series.items():
@@ -209,11 +219,7 @@ def plot_auc_vs_iteration(results: dict, path: Path) -> bool:
     ax.set_title(f"pose AUC per refinement iteration, {results['dataset']}")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    tmp = path.with_name(".tmp-" + path.name)
-    fig.savefig(tmp, format="png")
-    plt.close(fig)
-    os.replace(tmp, path)
+    _save(plt, fig, path)
     return True
 
 

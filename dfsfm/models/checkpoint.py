@@ -19,7 +19,8 @@ class CheckpointError(ValueError):
     """A checkpoint that is missing or was not written by train.py / export_checkpoint."""
 
 
-def _read(path: Path, option: str) -> tuple[dict, dict, dict]:
+def _read(path: Path, option: str) -> tuple[dict, dict]:
+    """(network configuration, network state dict) of either checkpoint form."""
     if not path.is_file():
         raise CheckpointError(f"{option}={path}: no such checkpoint")
     try:
@@ -29,12 +30,12 @@ def _read(path: Path, option: str) -> tuple[dict, dict, dict]:
     if not isinstance(ckpt, dict):
         raise CheckpointError(f"{option}={path}: not a refiner checkpoint")
     if "net_config" in ckpt:  # the compact form
-        return dict(ckpt["net_config"]), dict(ckpt["state_dict"]), dict(ckpt.get("metrics") or {})
+        return dict(ckpt["net_config"]), dict(ckpt["state_dict"])
     net_cfg = dict((ckpt.get("hyper_parameters") or {}).get("net_config") or {})
     if not net_cfg or "state_dict" not in ckpt:
         raise CheckpointError(f"{option}={path}: no net_config in the checkpoint (not written by train.py?)")
     state = {k[len("net."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("net.")}
-    return net_cfg, state, {}
+    return net_cfg, state
 
 
 def load_refiner(path: str | Path | None = None, option: str = "ckpt"):
@@ -43,7 +44,7 @@ def load_refiner(path: str | Path | None = None, option: str = "ckpt"):
     from .refiner import build_refiner
 
     path = DEFAULT_CHECKPOINT if path is None else Path(str(path)).expanduser()
-    net_cfg, state, _ = _read(path, option)
+    net_cfg, state = _read(path, option)
     net_cfg.pop("_target_", None)
     net = build_refiner(**{**net_cfg, "pretrained": False})
     try:
@@ -51,11 +52,6 @@ def load_refiner(path: str | Path | None = None, option: str = "ckpt"):
     except RuntimeError as e:
         raise CheckpointError(f"{option}={path}: weights do not fit the stored network configuration ({e})") from e
     return net.eval()
-
-
-def checkpoint_metrics(path: str | Path | None = None) -> dict:
-    path = DEFAULT_CHECKPOINT if path is None else Path(str(path))
-    return _read(path, "ckpt")[2]
 
 
 def save_refiner(state_dict: dict, net_config: dict, dst: str | Path, metrics: dict | None = None) -> Path:
@@ -74,7 +70,7 @@ def save_refiner(state_dict: dict, net_config: dict, dst: str | Path, metrics: d
 
 def export_checkpoint(src: str | Path, dst: str | Path, metrics: dict | None = None) -> Path:
     """Write the compact form of training checkpoint `src` to `dst`."""
-    net_cfg, state, _ = _read(Path(str(src)), "src")
+    net_cfg, state = _read(Path(str(src)), "src")
     return save_refiner(state, net_cfg, dst, metrics)
 
 

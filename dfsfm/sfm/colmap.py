@@ -408,7 +408,7 @@ def farthest_views(rec: pycolmap.Reconstruction) -> tuple[int, int]:
 
 
 def bundle_adjust(rec: pycolmap.Reconstruction, refine_poses: bool = True, refine_intrinsics: bool = True,
-                  loss_scale: float = 1.0, max_iterations: int = 100, num_threads: int = -1) -> dict:
+                  loss_scale: float = 1.0, max_iterations: int = 100, num_threads: int = -1) -> None:
     """Bundle adjustment of all registered images and points with a Cauchy loss.
 
     Gauge (paper supplementary, after COLMAP): the pose of one of the two farthest-apart views is
@@ -432,9 +432,8 @@ def bundle_adjust(rec: pycolmap.Reconstruction, refine_poses: bool = True, refin
         fixed, _ = farthest_views(rec)
         config.set_constant_rig_from_world_pose(rec.images[fixed].frame_id)
         config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-    summary = pycolmap.create_default_bundle_adjuster(o, config, rec).solve()
+    pycolmap.create_default_bundle_adjuster(o, config, rec).solve()
     rec.update_point_3d_errors()
-    return {"termination": str(getattr(summary, "termination_type", "")).rsplit(".", 1)[-1]}
 
 
 class TopologyAdjuster:
@@ -455,10 +454,6 @@ class TopologyAdjuster:
             self.observations = self.mapper.observation_manager
         else:
             self.observations = pycolmap.ObservationManager(rec)
-
-    @property
-    def can_complete(self) -> bool:
-        return self.mapper is not None
 
     def complete_and_merge(self, max_error: float) -> int:
         """Observations added by completing and merging tracks (0 without a database)."""

@@ -471,7 +471,8 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
     summary["warnings"] = focal_warnings(final, cfg.camera.plausible_focal_ratio)
     for w in summary["warnings"]:
         log.warning("%s", w)
-    gt = gt_comparison(out / summary["final_model"], scene_root) if scene_root is not None else None
+    # the final model's comparison was made already: the last iteration's, or the coarse one
+    gt = summary["refinement"][-1].get("ground_truth") if settings.iterations else summary.get("ground_truth_coarse")
     if gt is not None:
         summary["ground_truth"] = gt
     _atomic_write_json(out / "summary.json", summary)
