@@ -7,6 +7,7 @@ defaults:
 
 images: null            # a folder of images, or a scene folder (images/ inside)
 output: outputs/sfm     # run folder: cache/, database.db, coarse/, refined_iter<k>/, refined/, *.ply, summary.json
+match_cache: null       # match cache folder (null: <output>/cache); runs on the same images may share one, one process at a time
 seed: 0
 num_threads: -1         # COLMAP threads (-1: all cores)
 verbose: false          # COLMAP's own log
@@ -14,6 +15,13 @@ verbose: false          # COLMAP's own log
 quantization:
   r: 8                  # grid cell in pixels: round(x / r) * r; 0 = raw sub-pixel keypoints
   detector_r: 0         # the same for detector-based matchers (aliked/disk_lightglue): their keypoints repeat
+
+orientation:            # cameras rolled by 90/180/270 deg (XFeat*, LoFTR, ALIKED, DISK only match upright pairs)
+  mode: auto            # auto: find each image's quarter turn (XFeat sparse matches of every pair, 4 turns); upright: as stored
+  resize_max: 320       # px, longest side for the orientation test
+  top_k: 1024           # keypoints per image and turn
+  min_inliers: 30       # a pair votes for a turn with at least this many fundamental-matrix inliers ...
+  margin: 1.5           # ... and this many times the next-best turn's
 
 filters:                # between matching and quantization; counts removed go to summary.json
   min_score: 0.0        # extra confidence threshold on the matcher's scores
@@ -32,16 +40,19 @@ camera:
   plausible_focal_ratio: [0.25, 6.0]  # refined focal / max(W, H) outside this is flagged in summary.json
 
 verification:
-  ransac_max_error: 4.0 # px; the paper uses 4 (8 for high-resolution images)
+  ransac_max_error: auto  # px, or auto: half of quantization.r (4 px for r = 8; 4 px when r = 0)
   min_num_inliers: 15
-  min_inlier_ratio: 0.3 # of a pair's matches; semi-dense matches of non-overlapping views are noise
+  min_inlier_ratio: 0.3 # of a pair's matches (COLMAP's verification)
+  weak_pair_min_inlier_ratio: 0.6  # a pair below this ratio is dropped unless it is among the keep_top_k pairs with
+  keep_top_k: 5                    # most inliers of both its images (0 ratio: keep all); wrong semi-dense matches
+                                   # of views that do not overlap, or of a symmetric object's far side, fit F at 30-50 %
 
 mapping:
   mapper: incremental   # incremental (COLMAP) | global (GLOMAP) | known_poses (scene folder poses + intrinsics, fixed)
-  max_error: 4.0        # px: initial pair, triangulation, filtering (absolute pose: 3x)
+  max_error: auto       # px, or auto (as verification): initial pair, triangulation, filtering (absolute pose: 3x)
   min_num_matches: 15
   min_model_size: 3
-  init_min_tri_angle: 16.0  # degrees (COLMAP's default)
+  init_min_tri_angle: 4.0  # degrees; COLMAP's 16 finds no initial pair in small-baseline captures (5 views within 5 deg)
 
 refine:                 # iterative refinement: multi-view track refinement + bundle/topology adjustment
   iterations: 2         # 0: the coarse model only

@@ -70,6 +70,20 @@ def test_refiner_inference_moves_only_within_the_patch_and_handles_chunks():
     # features computed at half size: refined locations come back in full-size pixels
     half, _ = refine_observations(net, images.__getitem__, names, image_id, loc, seg, max_edge=40, progress=False)
     assert np.abs(half - loc).max() <= 2 * 4 + 1 + 1e-4
+    # an image stored turned (1.png a quarter, 2.png upside down) and its turn given: the same refinement
+    from dfsfm.sfm.orientation import rotate_image, rotate_points, unrotate_points
+
+    stored = {"0.png": images["0.png"], "1.png": rotate_image(images["1.png"], 1),
+              "2.png": rotate_image(images["2.png"], 2)}
+    turns = {"1.png": 3, "2.png": 2}  # the turns that bring them back
+    stored_loc = loc.copy()
+    for iid, k in ((2, 1), (3, 2)):
+        stored_loc[image_id == iid] = rotate_points(loc[image_id == iid], k, (80, 60))
+    turned, _ = refine_observations(net, stored.__getitem__, names, image_id, stored_loc, seg, progress=False,
+                                    turns=turns)
+    for iid, k in ((2, 1), (3, 2)):
+        turned[image_id == iid] = unrotate_points(turned[image_id == iid], k, (80, 60))
+    np.testing.assert_allclose(turned, one, atol=1e-4)
 
 
 # ---- the loop on a synthetic scene ---------------------------------------------------------------
@@ -83,8 +97,10 @@ def scene(tmp_path_factory):
 @pytest.fixture(scope="module")
 def coarse(scene, tmp_path_factory):
     out = tmp_path_factory.mktemp("refine_runs") / "coarse"
-    summary = run_sfm(sfm_config(images=str(scene), output=str(out), **{"quantization.r": 4,
-                                                                        "refine.iterations": 0}), progress=False)
+    # 4 px thresholds (auto would be r / 2 = 2): a coarser model, the refiner's input to improve on
+    summary = run_sfm(sfm_config(images=str(scene), output=str(out), **{
+        "quantization.r": 4, "verification.ransac_max_error": 4, "mapping.max_error": 4,
+        "refine.iterations": 0}), progress=False)
     assert summary["coarse"]["registered_images"] == 8
     return summary, out
 

@@ -15,7 +15,7 @@ from dfsfm.data.scene import read_scene
 from dfsfm.data.synthetic import SyntheticConfig, generate
 from dfsfm.eval.poses import pairwise_pose_errors
 from dfsfm.sfm.colmap import read_model
-from dfsfm.sfm.pipeline import SfMError, run_sfm
+from dfsfm.sfm.pipeline import SfMError, pixel_threshold, run_sfm
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -55,6 +55,18 @@ def test_registers_every_image_within_2_degrees(coarse_run, textured_scene):
     for stage in ("matching", "quantization", "mapping"):
         assert on_disk["stages"][stage]["seconds"] >= 0 and on_disk["stages"][stage]["peak_memory_mb"] > 0
     assert on_disk["ground_truth"]["max_rotation_error_deg"] < 2.0
+
+
+def test_thresholds_follow_the_quantization(coarse_run, textured_scene, tmp_path):
+    assert pixel_threshold("auto", 8, "x") == 4.0 and pixel_threshold("auto", 4, "x") == 2.0
+    assert pixel_threshold("auto", 0, "x") == 4.0 and pixel_threshold(3, 8, "x") == 3.0
+    summary, _ = coarse_run
+    assert summary["thresholds_px"] == {"quantization_r": 8, "verification": 4.0, "mapping": 4.0}
+    cfg = sfm_config(images=str(textured_scene), output=str(tmp_path / "r4"), **{"quantization.r": 4,
+                                                                                 "mapping.max_error": 3})
+    summary = run_sfm(cfg, progress=False)
+    assert summary["thresholds_px"] == {"quantization_r": 4, "verification": 2.0, "mapping": 3.0}
+    assert summary["coarse"]["registered_images"] == 8
 
 
 def test_rerun_reuses_match_cache(coarse_run, textured_scene, caplog):
@@ -133,6 +145,10 @@ def test_unrelated_images_explain_the_failure(tmp_path):
     ({"camera.mode": "shared"}, "camera.mode='shared'"),
     ({"mapping.mapper": "magic"}, "mapping.mapper='magic'"),
     ({"images": "/nonexistent/folder"}, "no such folder"),
+    ({"verification.ransac_max_error": -2}, "verification.ransac_max_error=-2"),
+    ({"mapping.max_error": "loose"}, "mapping.max_error='loose'"),
+    ({"verification.min_inlier_ratio": 1.5}, "verification.min_inlier_ratio=1.5"),
+    ({"orientation.mode": "sideways"}, "orientation.mode='sideways'"),
 ])
 def test_bad_config_values(tmp_path, textured_scene, override, message):
     override = {"images": str(textured_scene), **override}
@@ -164,6 +180,17 @@ def test_filters_run_in_the_pipeline(textured_scene, tmp_path, caplog):
     with caplog.at_level(logging.INFO, logger="dfsfm"):
         run_sfm(cfg, progress=False)
     assert "12 of 12 pairs already matched" in caplog.text  # forward and reverse matchings cached
+
+
+def test_an_upside_down_image_is_turned_and_registers(textured_scene, tmp_path):
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    for k in range(5):
+        img = cv2.imread(str(textured_scene / "images" / f"{k:03d}.png"))
+        cv2.imwrite(str(folder / f"{k:03d}.png"), img[::-1, ::-1] if k == 2 else img)
+    summary = run_sfm(sfm_config(images=str(folder), output=str(tmp_path / "o")), progress=False)
+    assert summary["orientation"]["turned_deg"] == {"002.png": 180}
+    assert summary["coarse"]["registered_images"] == 5
 
 
 def test_sift_baseline_in_the_same_pipeline(textured_scene, tmp_path):

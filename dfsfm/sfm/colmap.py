@@ -240,16 +240,43 @@ def verify_matches(db_path: str | Path, pairs: list[tuple[str, str]], ransac_max
     pycolmap.verify_matches(str(db_path), str(pairs_txt), options=opts)
 
 
+def prune_weak_pairs(db_path: str | Path, keep_top_k: int, min_inlier_ratio: float) -> list[tuple[str, str, int, float]]:
+    """Remove verified pairs that are weak on both counts from the database's view graph.
+
+    A pair survives when it is among the `keep_top_k` pairs with the most inliers of both its
+    images, or when at least `min_inlier_ratio` of its matches are inliers. Semi-dense matches
+    between views that do not overlap (or of a symmetric object's far side) still fit a loose
+    fundamental matrix at 30-50 %; each image's strongest pairs keep a scene of few, weak matches
+    (texture-poor views) connected. Returns the removed pairs as (name0, name1, inliers, ratio).
+    """
+    with pycolmap.Database.open(str(db_path)) as db:
+        names, verified = _verified_pairs(db)
+        pairs = [(i, j, n, n / max(1, int(db.read_matches(i, j).shape[0]))) for i, j, n in verified]
+        top: dict[int, set] = {}
+        for image_id in names:
+            mine = sorted((p for p in pairs if image_id in p[:2]), key=lambda p: -p[2])
+            top[image_id] = {p[:2] for p in mine[:int(keep_top_k)]}
+        removed = []
+        for i, j, n, ratio in pairs:
+            if ratio < min_inlier_ratio and not ((i, j) in top[i] and (i, j) in top[j]):
+                db.delete_two_view_geometry(i, j)
+                removed.append((names[i], names[j], n, ratio))
+    return removed
+
+
 def verified_pair_counts(db_path: str | Path) -> list[tuple[str, str, int]]:
     """(name0, name1, inliers) of every verified pair, most inliers first."""
     with pycolmap.Database.open(str(db_path)) as db:
-        names = {im.image_id: im.name for im in db.read_all_images()}
-        ids, geoms = db.read_two_view_geometries()
-        out = []
-        for pair_id, g in zip(ids, geoms):
-            i, j = pycolmap.pair_id_to_image_pair(pair_id)
-            out.append((names[i], names[j], int(len(g.inlier_matches))))
-    return sorted(out, key=lambda r: -r[2])
+        names, verified = _verified_pairs(db)
+    return sorted(((names[i], names[j], n) for i, j, n in verified), key=lambda r: -r[2])
+
+
+def _verified_pairs(db) -> tuple[dict[int, str], list[tuple[int, int, int]]]:
+    """An open database's image names by id and its verified pairs as (image_id0, image_id1, inliers)."""
+    names = {im.image_id: im.name for im in db.read_all_images()}
+    ids, geoms = db.read_two_view_geometries()
+    return names, [(*pycolmap.pair_id_to_image_pair(pair_id), int(len(g.inlier_matches)))
+                   for pair_id, g in zip(ids, geoms)]
 
 
 def incremental_options(max_error: float, min_num_matches: int, refine_intrinsics: bool,

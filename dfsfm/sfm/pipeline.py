@@ -223,13 +223,43 @@ def validate_config(cfg: DictConfig) -> None:
         RefineSettings.from_config(cfg.refine)
     except ValueError as e:
         raise SfMError(str(e)) from e
+    from .orientation import OrientationSettings
+
+    try:
+        OrientationSettings.from_config(cfg.orientation)
+    except ValueError as e:
+        raise SfMError(str(e)) from e
     if cfg.mapping.mapper not in MAPPERS:
         raise SfMError(f"mapping.mapper={cfg.mapping.mapper!r} is not one of {', '.join(MAPPERS)}")
     if cfg.mapping.mapper == "known_poses" and cfg.matcher.get("name") == "sift":
         raise SfMError("mapping.mapper=known_poses needs a dfsfm matcher (matcher=sift writes its own cameras)")
-    for section, key in (("verification", "ransac_max_error"), ("mapping", "max_error")):
-        if cfg[section][key] <= 0:
-            raise SfMError(f"{section}.{key}={cfg[section][key]} must be > 0")
+    for option in ("verification.ransac_max_error", "mapping.max_error"):
+        pixel_threshold(OmegaConf.select(cfg, option), 0, option)
+    for key in ("min_inlier_ratio", "weak_pair_min_inlier_ratio"):
+        v = cfg.verification[key]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < 1:
+            raise SfMError(f"verification.{key}={v!r} must be a number in [0, 1)")
+    k = cfg.verification.keep_top_k
+    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+        raise SfMError(f"verification.keep_top_k={k!r} must be an integer >= 1")
+
+
+RAW_KEYPOINT_THRESHOLD_PX = 4.0  # COLMAP's default, for keypoints that are not snapped to a grid
+
+
+def pixel_threshold(value, r: float, option: str) -> float:
+    """A verification / mapping threshold in pixels; `auto` ties it to the quantization cell `r`.
+
+    Snapping to an `r`-pixel grid moves a point by up to r/2 along each axis, so `auto` is r/2
+    (4 px for the default r = 8), or COLMAP's 4 px for unquantized keypoints (r = 0). Measured on
+    the three development scenes (temple, mobilebrick, lund door): for r = 8, 4 px beat 2, 6 and
+    8 px; for r = 4, 2 px beat 3 and 4 px (README, "Coarse stage on real photos").
+    """
+    if value == "auto":
+        return float(r) / 2 if r > 0 else RAW_KEYPOINT_THRESHOLD_PX
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0:
+        raise SfMError(f"{option}={value!r} must be a number of pixels > 0 or 'auto' (half of quantization.r)")
+    return float(value)
 
 
 def _atomic_write_json(path: Path, data: dict) -> None:
@@ -239,16 +269,20 @@ def _atomic_write_json(path: Path, data: dict) -> None:
 
 
 def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]], out: Path,
-                progress: bool = True, both_ways: bool = False):
+                progress: bool = True, both_ways: bool = False, orientation=None):
     """Run the matcher on every pair not in the cache.
 
+    With an `orientation` (`dfsfm.sfm.orientation.OrientationResult`), the second image of a pair
+    is turned upright relative to the first before matching; points come back in stored pixels.
     Returns ({pair: Matches}, {pair: Matches of the reverse matching, image 1 -> image 0} (empty
     unless `both_ways`), matcher name).
     """
     from .match_cache import MatchCache
+    from .matchers import Matches
+    from .orientation import rotate_image, unrotate_points
 
     matcher = instantiate(cfg.matcher)
-    cache_dir = out / "cache"
+    cache_dir = Path(str(cfg.match_cache)).expanduser() if cfg.get("match_cache") else out / "cache"
     cache_dir.mkdir(parents=True, exist_ok=True)
     image = images.load
 
@@ -256,11 +290,25 @@ def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]],
     # same names never reuses stale matches. A reverse matching is stored under its own key.
     digest = {n: file_sha1(images.paths[n])[:16] for n in {x for p in pairs for x in p}}
 
+    def turn(first, second):  # quarter turns applied to `second` when matched against `first`
+        return orientation.relative(first, second) if orientation is not None else 0
+
     def key(job):
         (a, b), reverse = job
-        if reverse:
-            return (f"{b}#{digest[b]}#reverse", f"{a}#{digest[a]}")
-        return (f"{a}#{digest[a]}", f"{b}#{digest[b]}")
+        first, second = (b, a) if reverse else (a, b)
+        k = turn(first, second)
+        tail = f"@rot{90 * k}" if k else ""
+        return (f"{first}#{digest[first]}" + ("#reverse" if reverse else ""), f"{second}#{digest[second]}{tail}")
+
+    def run(chunk):
+        inputs, turns = [], []
+        for (a, b), rev in chunk:
+            first, second = (b, a) if rev else (a, b)
+            turns.append((turn(first, second), images.sizes[second]))
+            inputs.append((image(first), rotate_image(image(second), turns[-1][0])))
+        outs = matcher.match_batch(inputs)
+        return [m if k == 0 else Matches(m.kpts0, unrotate_points(m.kpts1, k, size).astype(np.float32), m.scores)
+                for m, (k, size) in zip(outs, turns)]
 
     jobs = [(p, False) for p in pairs] + ([(p, True) for p in pairs] if both_ways else [])
     with MatchCache(cache_dir, matcher.config_key()) as cache:
@@ -272,8 +320,7 @@ def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]],
                   disable=not progress) as bar:
             for k in range(0, len(todo), batch):
                 chunk = todo[k:k + batch]
-                inputs = [(image(b), image(a)) if rev else (image(a), image(b)) for (a, b), rev in chunk]
-                for job, m in zip(chunk, matcher.match_batch(inputs)):
+                for job, m in zip(chunk, run(chunk)):
                     cache.put(key(job), m)
                 bar.update(len(chunk))
         forward = {p: cache.get(key((p, False))) for p in pairs}
@@ -304,6 +351,7 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
     """Pairs, matching, filtering, quantization, database, verification and mapping; returns the
     models COLMAP built, best first, and the database path (the `summary` is filled in)."""
     from . import colmap
+    from .orientation import OrientationSettings, estimate_rotations
     from .quantization import build_keypoints, quantize_matches
 
     cameras, image_camera, focal_sources = build_cameras(cfg, images)
@@ -312,13 +360,18 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
     image_ids = {name: k + 1 for k, name in enumerate(images.names)}
     db_path = out / "database.db"
     matcher_name = cfg.matcher.get("name", "unknown")
+    thresholds = {"r": 0}  # the quantization cell of this matcher's keypoints, once known
+
+    def ransac_px():
+        return pixel_threshold(cfg.verification.ransac_max_error, thresholds["r"], "verification.ransac_max_error")
 
     if matcher_name == "sift":
         with stages.stage("matching"):
             pairs_mode = cfg.pairs.get("_target_", "").rsplit(".", 1)[-1]
             colmap.sift_database(db_path, images.image_dir, images.names, summary["cameras"]["mode"] == "single",
                                  cfg.matcher.max_num_features, cfg.matcher.resize_max,
-                                 cfg.verification.ransac_max_error, cfg.num_threads,
+                                 pixel_threshold(cfg.verification.ransac_max_error, 0,
+                                                 "verification.ransac_max_error"), cfg.num_threads,
                                  sequential_overlap=cfg.pairs.window if pairs_mode == "SequentialPairs" else None)
         summary["pairs"] = len(images.names) * (len(images.names) - 1) // 2
     else:
@@ -326,9 +379,14 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
             selector = instantiate(cfg.pairs)
             pairs = selector(images.names, images.load)
         summary["pairs"] = len(pairs)
+        with stages.stage("orientation"):
+            orientation = estimate_rotations(images.names, images.load, pairs,
+                                             OrientationSettings.from_config(cfg.orientation), progress)
+        summary["orientation"] = {"mode": cfg.orientation.mode,
+                                  "turned_deg": {n: 90 * r for n, r in orientation.rotations.items() if r}}
         with stages.stage("matching"):
             raw, backward, matcher = match_pairs(cfg, images, pairs, out, progress,
-                                                 both_ways=bool(cfg.filters.mutual))
+                                                 both_ways=bool(cfg.filters.mutual), orientation=orientation)
             matcher_name = matcher.name
         with stages.stage("filtering"):
             filtered, removed = filter_matches(cfg, images, raw, backward)
@@ -338,6 +396,7 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
             q = {p: quantize_matches(m, r, size0=images.sizes[p[0]], size1=images.sizes[p[1]])
                  for p, m in filtered.items()}
             keypoints, index_matches = build_keypoints(q, r)
+        thresholds["r"] = r
         n_raw = int(sum(len(m) for m in raw.values()))
         n_q = int(sum(len(m) for m in index_matches.values()))
         kp_counts = [len(keypoints.get(n, ())) for n in images.names]
@@ -349,18 +408,28 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
                 {image_ids[n]: keypoints.get(n, np.zeros((0, 2))) for n in images.names},
                 {(image_ids[a], image_ids[b]): m for (a, b), m in index_matches.items()})
         with stages.stage("verification"):
-            colmap.verify_matches(db_path, pairs, cfg.verification.ransac_max_error,
+            colmap.verify_matches(db_path, pairs, ransac_px(),
                                   cfg.verification.min_num_inliers, cfg.verification.min_inlier_ratio,
                                   work_dir=out, seed=cfg.seed)
+        if matcher_name != "sift" and cfg.verification.weak_pair_min_inlier_ratio > 0:
+            weak = colmap.prune_weak_pairs(db_path, cfg.verification.keep_top_k,
+                                           cfg.verification.weak_pair_min_inlier_ratio)
+            summary["weak_pairs_removed"] = len(weak)
+            if weak:
+                log.info("verification: %d weak pairs removed (inlier ratio < %g and not among both images' %d "
+                         "strongest)", len(weak), cfg.verification.weak_pair_min_inlier_ratio,
+                         cfg.verification.keep_top_k)
     verified = colmap.verified_pair_counts(db_path)
     summary["verified_pairs"] = len(verified)
+    mapping_px = pixel_threshold(cfg.mapping.max_error, thresholds["r"], "mapping.max_error")
+    summary["thresholds_px"] = {"quantization_r": thresholds["r"], "verification": ransac_px(), "mapping": mapping_px}
 
     with stages.stage("mapping"):
         models_dir = Path(tempfile.mkdtemp(prefix=".models-", dir=out))
         try:
             if cfg.mapping.mapper == "incremental":
                 opts = colmap.incremental_options(
-                    cfg.mapping.max_error, cfg.mapping.min_num_matches,
+                    mapping_px, cfg.mapping.min_num_matches,
                     refine_intrinsics=not cfg.camera.known_intrinsics, num_threads=cfg.num_threads,
                     seed=cfg.seed, min_model_size=cfg.mapping.min_model_size,
                     init_min_tri_angle=cfg.mapping.init_min_tri_angle)
@@ -374,7 +443,7 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
                     {cid: cam for cid, (cam, _) in cameras.items()},
                     [(image_ids[n], n, image_camera[n], images.poses[n]) for n in images.names])
                 rec = colmap.triangulate_known_poses(rec, db_path, images.image_dir, models_dir,
-                                                     cfg.mapping.max_error, cfg.num_threads)
+                                                     mapping_px, cfg.num_threads)
                 models = {0: rec} if rec.num_points3D() else {}
         finally:
             shutil.rmtree(models_dir, ignore_errors=True)
@@ -385,7 +454,8 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
         _atomic_write_json(out / "summary.json", {**summary, "stages": stages.stages, "error": why})
         raise SfMError(f"no model could be built from {len(images.names)} images: {why} "
                        f"(mapping.min_num_matches={cfg.mapping.min_num_matches}, "
-                       f"verification.ransac_max_error={cfg.verification.ransac_max_error})")
+                       f"verification.ransac_max_error={ransac_px():g} px, "
+                       f"verification.min_inlier_ratio={cfg.verification.min_inlier_ratio})")
     summary["matcher"] = matcher_name
     return sorted(models.values(), key=_model_rank), db_path
 
@@ -453,7 +523,8 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
         try:
             history = run_refinement(rec, settings, net, images.load, db_path, out, stages,
                                      fix_poses=known_poses, fix_intrinsics=bool(cfg.camera.known_intrinsics),
-                                     seed=int(cfg.seed), num_threads=int(cfg.num_threads), progress=progress)
+                                     seed=int(cfg.seed), num_threads=int(cfg.num_threads), progress=progress,
+                                     turns={n: d // 90 for n, d in summary.get("orientation", {}).get("turned_deg", {}).items()})
         except RefinementError as e:
             _atomic_write_json(out / "summary.json", {**summary, "error": str(e)})
             raise SfMError(f"{e} (refine.max_error={settings.max_error}, refine.ckpt={cfg.refine.ckpt})") from e

@@ -122,10 +122,34 @@ def _to_tensor(image: np.ndarray, max_edge: int, device) -> tuple[torch.Tensor, 
 def refine_observations(net, load_image, image_names: dict[int, str], image_id: np.ndarray,
                         locations: np.ndarray, segments: Segments, device="cpu", max_edge: int = 1024,
                         chunk_observations: int = 16384, batch_tracks: int = 512,
-                        progress: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                        progress: bool = True, turns: dict[str, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Refined locations `(N, 2)` and variances `(N,)` (px^2; 0 for references) of the observations
     `(image_id (N,), locations (N, 2))` in original-image pixels. Features are computed at most at
-    `max_edge` pixels; images are processed per chunk of at most `chunk_observations` observations."""
+    `max_edge` pixels; images are processed per chunk of at most `chunk_observations` observations.
+    `turns` (name -> quarter turns, `dfsfm.sfm.orientation`) turns those images upright first: the
+    refiner, like the matchers, compares upright patches."""
+    turns = {int(i): turns[n] % 4 for i, n in image_names.items() if turns and turns.get(n, 0) % 4}
+    if turns:
+        from .orientation import rotate_image, rotate_points, unrotate_points
+
+        sizes = {}
+        plain_load, locations = load_image, np.asarray(locations, np.float64).copy()
+
+        def load_image(name):
+            return rotate_image(plain_load(name), turn_of.get(name, 0))
+
+        turn_of = {image_names[i]: k for i, k in turns.items()}
+        for iid, k in turns.items():
+            h, w = plain_load(image_names[iid]).shape[:2]
+            sizes[iid] = (w, h)
+            sel = image_id == iid
+            locations[sel] = rotate_points(locations[sel], k, (w, h))
+        refined, variance = refine_observations(net, load_image, image_names, image_id, locations, segments,
+                                                device, max_edge, chunk_observations, batch_tracks, progress)
+        for iid, k in turns.items():
+            sel = image_id == iid
+            refined[sel] = unrotate_points(refined[sel], k, sizes[iid])
+        return refined, variance
     p = net.p
     refined = np.asarray(locations, np.float64).copy()
     variance = np.zeros(len(locations))
@@ -270,9 +294,10 @@ def load_configured_refiner(r):
 
 def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_dir, stages,
                    fix_poses: bool = False, fix_intrinsics: bool = False, seed: int = 0,
-                   num_threads: int = -1, progress: bool = True) -> list[dict]:
+                   num_threads: int = -1, progress: bool = True, turns: dict[str, int] | None = None) -> list[dict]:
     """Refine reconstruction `rec` in place; writes `out_dir/refined_iter<k>/` after each iteration
-    and returns per-iteration statistics. `db_path` (or None) gives TA its correspondence graph."""
+    and returns per-iteration statistics. `db_path` (or None) gives TA its correspondence graph;
+    `turns` the quarter turns that make images upright (see `refine_observations`)."""
     from . import colmap
 
     names = {int(i): rec.images[i].name for i in rec.images}
@@ -292,7 +317,7 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
                 segments = build_segments(starts, refs, settings.max_views)
                 xy, _ = refine_observations(net, load_image, names, obs.image_id, inp, segments,
                                             settings.device, settings.max_edge, settings.chunk_observations,
-                                            settings.batch_tracks, progress)
+                                            settings.batch_tracks, progress, turns)
                 colmap.set_keypoints(rec, obs.image_id, obs.point2D_idx, xy)
                 shift = np.linalg.norm(xy - obs.xy, axis=1)
                 stat.update({"tracks": int(len(starts) - 1), "segments": int(len(segments.obs)),

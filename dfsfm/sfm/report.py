@@ -55,7 +55,13 @@ def print_summary(summary: dict, cfg=None) -> None:
     c = summary["coarse"]
     lines = [f"images      {c['registered_images']}/{summary['images']['total']} registered"
              f" ({summary['cameras']['count']} camera(s))",
-             f"matcher     {summary['matcher']}  pairs={summary['pairs']}  verified={summary['verified_pairs']}"]
+             f"matcher     {summary['matcher']}  pairs={summary['pairs']}  verified={summary['verified_pairs']}"
+             + (f" (weak removed={summary['weak_pairs_removed']})" if summary.get("weak_pairs_removed") else "")
+             + (f"  thresholds={summary['thresholds_px']['verification']:g}/{summary['thresholds_px']['mapping']:g} px"
+                if "thresholds_px" in summary else "")]
+    turned = summary.get("orientation", {}).get("turned_deg")
+    if turned:
+        lines.append("turned      " + "  ".join(f"{n} {d}°" for n, d in turned.items()))
     if "matches" in summary:
         m = summary["matches"]
         lines.append(f"matches     raw={m['raw']}  quantized(r={m['quantization_r']})={m['quantized']}  "

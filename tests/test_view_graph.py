@@ -1,0 +1,41 @@
+"""Weak-pair pruning of the verified view graph, on a hand-built COLMAP database."""
+
+import numpy as np
+import pycolmap
+
+from dfsfm.geometry import Camera
+from dfsfm.sfm.colmap import prune_weak_pairs, verified_pair_counts, write_database
+
+
+def _database(path, pairs):
+    """Five images; `pairs`: {(i, j): (matches, inliers)}, written as raw and verified matches."""
+    cam = Camera("SIMPLE_RADIAL", 100, 100, np.array([120.0, 49.5, 49.5, 0.0]))
+    images = [(i, f"{i}.png", 1) for i in range(1, 6)]
+    kps = {i: np.random.default_rng(i).uniform(0, 99, (500, 2)) for i in range(1, 6)}
+    raw = {p: np.stack([np.arange(m), np.arange(m)], 1) for p, (m, _) in pairs.items()}
+    write_database(path, {1: (cam, False)}, images, kps, raw)
+    with pycolmap.Database.open(str(path)) as db:
+        for (i, j), (m, n) in pairs.items():
+            g = pycolmap.TwoViewGeometry()
+            g.config = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+            g.inlier_matches = raw[i, j][:n].astype(np.uint32)
+            db.write_two_view_geometry(i, j, g)
+
+
+def test_weak_pairs_go_unless_both_images_rank_them_high(tmp_path):
+    pairs = {(1, 2): (400, 360), (2, 3): (300, 150), (3, 4): (200, 180), (4, 5): (100, 40),
+             (1, 3): (200, 60), (1, 5): (250, 80), (2, 5): (300, 120)}
+    db = tmp_path / "database.db"
+    _database(db, pairs)
+    removed = prune_weak_pairs(db, keep_top_k=2, min_inlier_ratio=0.6)
+    # two strongest per image: 1 -> (1,2) (1,5); 2 -> (1,2) (2,3); 3 -> (3,4) (2,3); 4 -> (3,4) (4,5);
+    # 5 -> (2,5) (1,5). Below 0.6 and not in both lists: (1,3), (4,5) and (2,5); (2,3) at 0.5 and
+    # (1,5) at 0.32 are both images' strong links and stay.
+    gone = {(a, b) for a, b, *_ in removed}
+    assert gone == {("1.png", "3.png"), ("4.png", "5.png"), ("2.png", "5.png")}
+    kept = {(a, b) for a, b, _ in verified_pair_counts(db)}
+    assert kept == {("1.png", "2.png"), ("2.png", "3.png"), ("3.png", "4.png"), ("1.png", "5.png")}
+    for a, b, n, ratio in removed:
+        assert ratio < 0.6 and n == pairs[int(a[0]), int(b[0])][1]
+    _database(db, pairs)
+    assert prune_weak_pairs(db, keep_top_k=2, min_inlier_ratio=0.0) == []  # ratio 0: keep everything
