@@ -38,6 +38,7 @@ def test_evaluate_tiny_synthetic(tiny):
     (row,) = results["units"]
     assert row["method"] == "dfsfm" and row["id"] == "textured" and row["status"] == "ok"
     assert row["registered"] >= 3 and row["points"] > 20
+    assert 0 <= row["focal_error_pct"] < 100  # the recovered focal against the scene's intrinsics
     auc = row["auc"]
     assert list(auc) == ["1.0", "3.0", "5.0", "10.0", "20.0"]
     assert 0 < auc["20.0"] <= 100 and auc["1.0"] <= auc["5.0"] <= auc["20.0"]
@@ -57,7 +58,7 @@ def test_evaluate_tiny_synthetic(tiny):
     scene = json.loads((report / "scenes" / "dfsfm" / "textured.json").read_text())
     assert scene["auc"] == auc and scene["run_dir"] == row["run_dir"]
     md = (report / "summary.md").read_text()
-    assert "| dfsfm | 1 | 0 |" in md and "AUC@5°" in md and "acc@0.5%" in md
+    assert "| dfsfm | 1 | 0 |" in md and "AUC@5°" in md and "acc@0.5%" in md and "focal err. %" in md
     assert "per refinement iteration" in md and "| dfsfm | 2 |" in md
     assert (report / "auc_vs_iteration.png").stat().st_size > 1000
     rows = list(csv.reader((report / "per_scene.csv").open()))

@@ -154,6 +154,22 @@ def _finite_or_none(x):
     return None if not np.isfinite(x) else float(x)
 
 
+def focal_error_pct(model, intrinsics: dict | None) -> float | None:
+    """Median over registered images of |f - f_gt| / f_gt in percent (f: the mean of fx, fy); None
+    without ground-truth intrinsics or registered images."""
+    if not intrinsics:
+        return None
+    rel = []
+    for im in model.images.values():
+        if im.cam_from_world is None or im.name not in intrinsics:
+            continue
+        K = np.asarray(intrinsics[im.name])
+        f_gt = 0.5 * (K[0, 0] + K[1, 1])
+        f = float(np.mean(model.cameras[im.camera_id].focal))
+        rel.append(abs(f - f_gt) / f_gt * 100)
+    return float(np.median(rel)) if rel else None
+
+
 def unit_metrics(unit: EvalUnit, result: RunResult, auc_thresholds, gt_cache: dict) -> dict:
     """Pose AUC, registration rate, triangulation accuracy / completeness and stage times of a run."""
     from ..sfm.colmap import read_model
@@ -176,6 +192,7 @@ def unit_metrics(unit: EvalUnit, result: RunResult, auc_thresholds, gt_cache: di
         "auc": {str(t): v for t, v in pose_auc(err["max"], auc_thresholds).items()},
         "pair_errors_deg": [_finite_or_none(e) for e in err["max"]],
         "points": len(model.points3D) if model is not None else 0,
+        "focal_error_pct": focal_error_pct(model, unit.intrinsics) if model is not None else None,
     }
     # the metric per refinement iteration (0: the coarse model)
     iters = []

@@ -31,6 +31,8 @@ def summarize(rows: list[dict], methods: list[str]) -> dict:
              "registration_rate": float(np.mean([r["registration_rate"] for r in rs])),
              "auc": {t: float(np.mean([r["auc"][t] for r in rs])) for t in rs[0]["auc"]},
              "points": float(np.mean([r["points"] for r in rs]))}
+        focal = [r["focal_error_pct"] for r in rs if r.get("focal_error_pct") is not None]
+        s["focal_error_pct"] = float(np.median(focal)) if focal else None  # median over units
         tri = [r["triangulation"] for r in rs if "triangulation" in r]
         if tri:
             labels = tri[0]["thresholds"]
@@ -57,6 +59,10 @@ def _tau_label(t: str, relative: bool) -> str:
     return f"{v * 100:g}cm" if v < 1 else f"{v:g}m"
 
 
+def _pct(value) -> str:
+    return "-" if value is None else f"{value:.1f}"
+
+
 def summary_table(results: dict) -> list[list[str]]:
     """Header + one row per method of the mean metrics."""
     summ = results["summary"]
@@ -69,14 +75,14 @@ def summary_table(results: dict) -> list[list[str]]:
     rel = first.get("triangulation_relative", False)
     header += [f"acc@{_tau_label(t, rel)}" for t in tri_labels]
     header += [f"comp@{_tau_label(t, rel)}" for t in tri_labels]
-    header += ["points", "time s"]
+    header += ["focal err. %", "points", "time s"]
     table = [header]
     for m, s in summ.items():
         row = [m, str(s["units"]), str(s["failed"]), f"{s['registration_rate']:.1f}"]
         row += [f"{s['auc'][t]:.1f}" for t in aucs]
         row += [f"{s.get('accuracy', {}).get(t, float('nan')):.1f}" for t in tri_labels]
         row += [f"{s.get('completeness', {}).get(t, float('nan')):.2f}" for t in tri_labels]
-        row += [f"{s['points']:.0f}", f"{s['seconds_total']:.1f}"]
+        row += [_pct(s.get("focal_error_pct")), f"{s['points']:.0f}", f"{s['seconds_total']:.1f}"]
         table.append(row)
     return table
 
@@ -99,12 +105,13 @@ def per_unit_table(results: dict) -> list[list[str]]:
     if not rows:
         return [["scene"]]
     aucs = list(rows[0]["auc"])
-    header = ["scene", "method", "reg."] + [f"AUC@{float(t):g}°" for t in aucs] + ["points", "time s", "status"]
+    header = (["scene", "method", "reg."] + [f"AUC@{float(t):g}°" for t in aucs]
+              + ["focal err. %", "points", "time s", "status"])
     table = [header]
     for r in sorted(rows, key=lambda r: (r["id"], list(results["summary"]).index(r["method"]))):
         table.append([r["id"], r["method"], f"{r['registered']}/{r['images']}"]
                      + [f"{r['auc'][t]:.1f}" for t in aucs]
-                     + [str(r["points"]), f"{r['seconds_total']:.1f}",
+                     + [_pct(r.get("focal_error_pct")), str(r["points"]), f"{r['seconds_total']:.1f}",
                         r["status"] + (" (cached)" if r["cached"] else "")])
     return table
 
@@ -136,7 +143,7 @@ def per_unit_csv(results: dict) -> str:
     tri = next((r["triangulation"]["thresholds"] for r in rows if "triangulation" in r), [])
     header = (["method", "scene", "bag", "images", "registered", "registration_rate", "status"]
               + [f"auc@{t}" for t in aucs] + [f"accuracy@{t}" for t in tri] + [f"completeness@{t}" for t in tri]
-              + ["points", "seconds_total"] + [f"seconds_{s}" for s in stages] + ["run_dir"])
+              + ["focal_error_pct", "points", "seconds_total"] + [f"seconds_{s}" for s in stages] + ["run_dir"])
     table = [header]
     for r in rows:
         t = r.get("triangulation", {})
@@ -145,7 +152,8 @@ def per_unit_csv(results: dict) -> str:
                      + [f"{r['auc'][a]:.3f}" for a in aucs]
                      + [f"{t['accuracy'][x]:.3f}" if t else "" for x in tri]
                      + [f"{t['completeness'][x]:.3f}" if t else "" for x in tri]
-                     + [r["points"], f"{r['seconds_total']:.2f}"]
+                     + ["" if r.get("focal_error_pct") is None else f"{r['focal_error_pct']:.3f}",
+                        r["points"], f"{r['seconds_total']:.2f}"]
                      + [f"{r['seconds'].get(s, 0.0):.2f}" for s in stages] + [r["run_dir"]])
     return _csv([[str(c) for c in row] for row in table])
 
