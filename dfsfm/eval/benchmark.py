@@ -47,9 +47,10 @@ from .datasets import DatasetError, EvalUnit, load_units, materialize
 log = logging.getLogger("dfsfm")
 
 CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
-# Keys of the eval config that are not options of an SfM run (left out of the run's cache key).
+# Keys of the eval config that are not options of an SfM run, or do not change its result (left
+# out of the run's cache key).
 EVAL_ONLY_KEYS = ("dataset", "methods", "benchmark", "output", "images", "demo", "verbose", "num_threads",
-                  "task", "tracks")
+                  "task", "tracks", "match_cache")
 KEY_VERSION = 2  # bump when the way a run is made changes without a config change
 
 
