@@ -29,13 +29,24 @@ def test_weak_pairs_go_unless_both_images_rank_them_high(tmp_path):
     _database(db, pairs)
     removed = prune_weak_pairs(db, keep_top_k=2, min_inlier_ratio=0.6)
     # two strongest per image: 1 -> (1,2) (1,5); 2 -> (1,2) (2,3); 3 -> (3,4) (2,3); 4 -> (3,4) (4,5);
-    # 5 -> (2,5) (1,5). Below 0.6 and not in both lists: (1,3), (4,5) and (2,5); (2,3) at 0.5 and
-    # (1,5) at 0.32 are both images' strong links and stay.
+    # 5 -> (2,5) (1,5). Below 0.6 and not in both lists: (1,3), (4,5) and (2,5), but (2,5) is 5's
+    # strongest pair and stays; (2,3) at 0.5 and (1,5) at 0.32 are both images' strong links.
     gone = {(a, b) for a, b, *_ in removed}
-    assert gone == {("1.png", "3.png"), ("4.png", "5.png"), ("2.png", "5.png")}
+    assert gone == {("1.png", "3.png"), ("4.png", "5.png")}
     kept = {(a, b) for a, b, _ in verified_pair_counts(db)}
-    assert kept == {("1.png", "2.png"), ("2.png", "3.png"), ("3.png", "4.png"), ("1.png", "5.png")}
+    assert kept == {("1.png", "2.png"), ("2.png", "3.png"), ("3.png", "4.png"), ("1.png", "5.png"),
+                    ("2.png", "5.png")}
     for a, b, n, ratio in removed:
         assert ratio < 0.6 and n == pairs[int(a[0]), int(b[0])][1]
     _database(db, pairs)
     assert prune_weak_pairs(db, keep_top_k=2, min_inlier_ratio=0.0) == []  # ratio 0: keep everything
+
+
+def test_no_image_loses_its_last_link(tmp_path):
+    # 5's only pairs are weak links to 1 and 2, which each have two stronger pairs
+    pairs = {(1, 2): (400, 360), (1, 3): (300, 250), (2, 3): (300, 250), (3, 4): (300, 250),
+             (1, 5): (100, 50), (2, 5): (100, 45)}
+    db = tmp_path / "database.db"
+    _database(db, pairs)
+    removed = prune_weak_pairs(db, keep_top_k=2, min_inlier_ratio=0.6)
+    assert [(a, b) for a, b, *_ in removed] == [("2.png", "5.png")]  # (1,5), 5's strongest, stays

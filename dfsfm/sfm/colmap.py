@@ -244,7 +244,8 @@ def prune_weak_pairs(db_path: str | Path, keep_top_k: int, min_inlier_ratio: flo
     """Remove verified pairs that are weak on both counts from the database's view graph.
 
     A pair survives when it is among the `keep_top_k` pairs with the most inliers of both its
-    images, or when at least `min_inlier_ratio` of its matches are inliers. Semi-dense matches
+    images, when it is the strongest pair of either image (no image loses its last link), or when
+    at least `min_inlier_ratio` of its matches are inliers. Semi-dense matches
     between views that do not overlap (or of a symmetric object's far side) still fit a loose
     fundamental matrix at 30-50 %; each image's strongest pairs keep a scene of few, weak matches
     (texture-poor views) connected. Returns the removed pairs as (name0, name1, inliers, ratio).
@@ -253,12 +254,14 @@ def prune_weak_pairs(db_path: str | Path, keep_top_k: int, min_inlier_ratio: flo
         names, verified = _verified_pairs(db)
         pairs = [(i, j, n, n / max(1, int(db.read_matches(i, j).shape[0]))) for i, j, n in verified]
         top: dict[int, set] = {}
+        best: set = set()
         for image_id in names:
             mine = sorted((p for p in pairs if image_id in p[:2]), key=lambda p: -p[2])
             top[image_id] = {p[:2] for p in mine[:int(keep_top_k)]}
+            best.update(p[:2] for p in mine[:1])
         removed = []
         for i, j, n, ratio in pairs:
-            if ratio < min_inlier_ratio and not ((i, j) in top[i] and (i, j) in top[j]):
+            if ratio < min_inlier_ratio and (i, j) not in best and not ((i, j) in top[i] and (i, j) in top[j]):
                 db.delete_two_view_geometry(i, j)
                 removed.append((names[i], names[j], n, ratio))
     return removed

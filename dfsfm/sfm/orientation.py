@@ -72,7 +72,7 @@ class OrientationSettings:
 
     @classmethod
     def from_config(cls, cfg) -> "OrientationSettings":
-        s = cls(**{k: cfg[k] for k in ("mode", "resize_max", "top_k", "min_inliers", "margin") if k in cfg})
+        s = cls(**{k: cfg[k] for k in ("mode", "resize_max", "top_k", "min_inliers", "margin", "ransac_px") if k in cfg})
         if s.mode not in MODES:
             raise ValueError(f"orientation.mode={s.mode!r} is not one of {', '.join(MODES)}")
         if int(s.resize_max) < 64:

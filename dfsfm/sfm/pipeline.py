@@ -272,8 +272,8 @@ def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]],
                 progress: bool = True, both_ways: bool = False, orientation=None):
     """Run the matcher on every pair not in the cache.
 
-    With an `orientation` (`dfsfm.sfm.orientation.OrientationResult`), the second image of a pair
-    is turned upright relative to the first before matching; points come back in stored pixels.
+    With an `orientation` (`dfsfm.sfm.orientation.OrientationResult`), both images of a pair are
+    turned upright before matching; points come back in stored pixels.
     Returns ({pair: Matches}, {pair: Matches of the reverse matching, image 1 -> image 0} (empty
     unless `both_ways`), matcher name).
     """
@@ -290,25 +290,26 @@ def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]],
     # same names never reuses stale matches. A reverse matching is stored under its own key.
     digest = {n: file_sha1(images.paths[n])[:16] for n in {x for p in pairs for x in p}}
 
-    def turn(first, second):  # quarter turns applied to `second` when matched against `first`
-        return orientation.relative(first, second) if orientation is not None else 0
+    def turn(name):  # quarter turns that bring `name` upright
+        return orientation.rotations.get(name, 0) % 4 if orientation is not None else 0
+
+    def tag(name):
+        return f"{name}#{digest[name]}" + (f"@rot{90 * turn(name)}" if turn(name) else "")
 
     def key(job):
         (a, b), reverse = job
         first, second = (b, a) if reverse else (a, b)
-        k = turn(first, second)
-        tail = f"@rot{90 * k}" if k else ""
-        return (f"{first}#{digest[first]}" + ("#reverse" if reverse else ""), f"{second}#{digest[second]}{tail}")
+        return (tag(first) + ("#reverse" if reverse else ""), tag(second))
+
+    def back(points, name):  # matcher points of the upright image -> stored pixels
+        k = turn(name)
+        return points if k == 0 else unrotate_points(points, k, images.sizes[name])
 
     def run(chunk):
-        inputs, turns = [], []
-        for (a, b), rev in chunk:
-            first, second = (b, a) if rev else (a, b)
-            turns.append((turn(first, second), images.sizes[second]))
-            inputs.append((image(first), rotate_image(image(second), turns[-1][0])))
-        outs = matcher.match_batch(inputs)
-        return [m if k == 0 else Matches(m.kpts0, unrotate_points(m.kpts1, k, size).astype(np.float32), m.scores)
-                for m, (k, size) in zip(outs, turns)]
+        names = [(b, a) if rev else (a, b) for (a, b), rev in chunk]
+        outs = matcher.match_batch([(rotate_image(image(f), turn(f)), rotate_image(image(s), turn(s)))
+                                    for f, s in names])
+        return [Matches(back(m.kpts0, f), back(m.kpts1, s), m.scores) for m, (f, s) in zip(outs, names)]
 
     jobs = [(p, False) for p in pairs] + ([(p, True) for p in pairs] if both_ways else [])
     with MatchCache(cache_dir, matcher.config_key()) as cache:
@@ -422,7 +423,8 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
     verified = colmap.verified_pair_counts(db_path)
     summary["verified_pairs"] = len(verified)
     mapping_px = pixel_threshold(cfg.mapping.max_error, thresholds["r"], "mapping.max_error")
-    summary["thresholds_px"] = {"quantization_r": thresholds["r"], "verification": ransac_px(), "mapping": mapping_px}
+    summary["thresholds_px"] = {"quantization_r": thresholds["r"], "verification": ransac_px(),
+                                "mapping": None if cfg.mapping.mapper == "global" else mapping_px}  # GLOMAP: its own
 
     with stages.stage("mapping"):
         models_dir = Path(tempfile.mkdtemp(prefix=".models-", dir=out))
