@@ -52,6 +52,7 @@ mapping:
   max_error: auto       # px, or auto (as verification): initial pair, triangulation, filtering (absolute pose: 3x)
   min_num_matches: 15
   min_model_size: 3
+  attempts: 3           # incremental: a model that leaves images out is rebuilt with the next seeds; the best is kept
   init_min_tri_angle: 4.0  # degrees; COLMAP's 16 finds no initial pair in small-baseline captures (5 views within 5 deg)
 
 refine:                 # iterative refinement: multi-view track refinement + bundle/topology adjustment

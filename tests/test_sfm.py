@@ -52,6 +52,7 @@ def test_registers_every_image_within_2_degrees(coarse_run, textured_scene):
     assert (out / "coarse.ply").is_file()
     on_disk = json.loads((out / "summary.json").read_text())
     assert on_disk["coarse"]["points"] > 100
+    assert on_disk["mapping_attempts"] == 1  # every image registered: no retry with another seed
     for stage in ("matching", "quantization", "mapping"):
         assert on_disk["stages"][stage]["seconds"] >= 0 and on_disk["stages"][stage]["peak_memory_mb"] > 0
     assert on_disk["ground_truth"]["max_rotation_error_deg"] < 2.0
@@ -149,6 +150,7 @@ def test_unrelated_images_explain_the_failure(tmp_path):
     ({"mapping.max_error": "loose"}, "mapping.max_error='loose'"),
     ({"verification.min_inlier_ratio": 1.5}, "verification.min_inlier_ratio=1.5"),
     ({"orientation.mode": "sideways"}, "orientation.mode='sideways'"),
+    ({"mapping.attempts": 0}, "mapping.attempts=0"),
 ])
 def test_bad_config_values(tmp_path, textured_scene, override, message):
     override = {"images": str(textured_scene), **override}

@@ -229,6 +229,9 @@ def validate_config(cfg: DictConfig) -> None:
         OrientationSettings.from_config(cfg.orientation)
     except ValueError as e:
         raise SfMError(str(e)) from e
+    a = cfg.mapping.attempts
+    if isinstance(a, bool) or not isinstance(a, int) or a < 1:
+        raise SfMError(f"mapping.attempts={a!r} must be an integer >= 1")
     if cfg.mapping.mapper not in MAPPERS:
         raise SfMError(f"mapping.mapper={cfg.mapping.mapper!r} is not one of {', '.join(MAPPERS)}")
     if cfg.mapping.mapper == "known_poses" and cfg.matcher.get("name") == "sift":
@@ -430,13 +433,23 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
         models_dir = Path(tempfile.mkdtemp(prefix=".models-", dir=out))
         try:
             if cfg.mapping.mapper == "incremental":
-                opts = colmap.incremental_options(
-                    mapping_px, cfg.mapping.min_num_matches,
-                    refine_intrinsics=not cfg.camera.known_intrinsics, num_threads=cfg.num_threads,
-                    seed=cfg.seed, min_model_size=cfg.mapping.min_model_size,
-                    init_min_tri_angle=cfg.mapping.init_min_tri_angle)
-                models = colmap.map_incremental(db_path, images.image_dir, models_dir, opts,
-                                                len(images.names), progress)
+                # a model that leaves images out is retried with other seeds (initial pair and
+                # RANSAC choices differ); the attempt whose largest model ranks best is kept
+                models, attempts = {}, 0
+                for attempts in range(1, int(cfg.mapping.attempts) + 1):
+                    opts = colmap.incremental_options(
+                        mapping_px, cfg.mapping.min_num_matches,
+                        refine_intrinsics=not cfg.camera.known_intrinsics, num_threads=cfg.num_threads,
+                        seed=int(cfg.seed) + attempts - 1, min_model_size=cfg.mapping.min_model_size,
+                        init_min_tri_angle=cfg.mapping.init_min_tri_angle)
+                    found = colmap.map_incremental(db_path, images.image_dir, models_dir / str(attempts), opts,
+                                                   len(images.names), progress)
+                    if found and (not models or _model_rank(min(found.values(), key=_model_rank))
+                                  < _model_rank(min(models.values(), key=_model_rank))):
+                        models = found
+                    if models and max(m.num_reg_images() for m in models.values()) == len(images.names):
+                        break
+                summary["mapping_attempts"] = attempts
             elif cfg.mapping.mapper == "global":
                 models = colmap.map_global(db_path, images.image_dir, models_dir, cfg.num_threads,
                                            cfg.seed, cfg.mapping.min_num_matches)
