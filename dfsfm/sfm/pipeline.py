@@ -364,18 +364,14 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
     image_ids = {name: k + 1 for k, name in enumerate(images.names)}
     db_path = out / "database.db"
     matcher_name = cfg.matcher.get("name", "unknown")
-    thresholds = {"r": 0}  # the quantization cell of this matcher's keypoints, once known
-
-    def ransac_px():
-        return pixel_threshold(cfg.verification.ransac_max_error, thresholds["r"], "verification.ransac_max_error")
+    cell = 0  # the quantization cell of the keypoints in the database (SIFT's: none)
 
     if matcher_name == "sift":
+        ransac_px = pixel_threshold(cfg.verification.ransac_max_error, cell, "verification.ransac_max_error")
         with stages.stage("matching"):
             pairs_mode = cfg.pairs.get("_target_", "").rsplit(".", 1)[-1]
             colmap.sift_database(db_path, images.image_dir, images.names, summary["cameras"]["mode"] == "single",
-                                 cfg.matcher.max_num_features, cfg.matcher.resize_max,
-                                 pixel_threshold(cfg.verification.ransac_max_error, 0,
-                                                 "verification.ransac_max_error"), cfg.num_threads,
+                                 cfg.matcher.max_num_features, cfg.matcher.resize_max, ransac_px, cfg.num_threads,
                                  sequential_overlap=cfg.pairs.window if pairs_mode == "SequentialPairs" else None)
         summary["pairs"] = len(images.names) * (len(images.names) - 1) // 2
     else:
@@ -400,7 +396,8 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
             q = {p: quantize_matches(m, r, size0=images.sizes[p[0]], size1=images.sizes[p[1]])
                  for p, m in filtered.items()}
             keypoints, index_matches = build_keypoints(q, r)
-        thresholds["r"] = r
+        cell = r
+        ransac_px = pixel_threshold(cfg.verification.ransac_max_error, cell, "verification.ransac_max_error")
         n_raw = int(sum(len(m) for m in raw.values()))
         n_q = int(sum(len(m) for m in index_matches.values()))
         kp_counts = [len(keypoints.get(n, ())) for n in images.names]
@@ -412,10 +409,10 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
                 {image_ids[n]: keypoints.get(n, np.zeros((0, 2))) for n in images.names},
                 {(image_ids[a], image_ids[b]): m for (a, b), m in index_matches.items()})
         with stages.stage("verification"):
-            colmap.verify_matches(db_path, pairs, ransac_px(),
+            colmap.verify_matches(db_path, pairs, ransac_px,
                                   cfg.verification.min_num_inliers, cfg.verification.min_inlier_ratio,
                                   work_dir=out, seed=cfg.seed)
-        if matcher_name != "sift" and cfg.verification.weak_pair_min_inlier_ratio > 0:
+        if cfg.verification.weak_pair_min_inlier_ratio > 0:
             weak = colmap.prune_weak_pairs(db_path, cfg.verification.keep_top_k,
                                            cfg.verification.weak_pair_min_inlier_ratio)
             summary["weak_pairs_removed"] = len(weak)
@@ -425,8 +422,8 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
                          cfg.verification.keep_top_k)
     verified = colmap.verified_pair_counts(db_path)
     summary["verified_pairs"] = len(verified)
-    mapping_px = pixel_threshold(cfg.mapping.max_error, thresholds["r"], "mapping.max_error")
-    summary["thresholds_px"] = {"quantization_r": thresholds["r"], "verification": ransac_px(),
+    mapping_px = pixel_threshold(cfg.mapping.max_error, cell, "mapping.max_error")
+    summary["thresholds_px"] = {"quantization_r": cell, "verification": ransac_px,
                                 "mapping": None if cfg.mapping.mapper == "global" else mapping_px}  # GLOMAP: its own
 
     with stages.stage("mapping"):
@@ -435,6 +432,9 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
             if cfg.mapping.mapper == "incremental":
                 # a model that leaves images out is retried with other seeds (initial pair and
                 # RANSAC choices differ); the attempt whose largest model ranks best is kept
+                def rank(found):  # of an attempt: its best model's
+                    return min(map(_model_rank, found.values()))
+
                 models, attempts = {}, 0
                 for attempts in range(1, int(cfg.mapping.attempts) + 1):
                     opts = colmap.incremental_options(
@@ -444,8 +444,7 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
                         init_min_tri_angle=cfg.mapping.init_min_tri_angle)
                     found = colmap.map_incremental(db_path, images.image_dir, models_dir / str(attempts), opts,
                                                    len(images.names), progress)
-                    if found and (not models or _model_rank(min(found.values(), key=_model_rank))
-                                  < _model_rank(min(models.values(), key=_model_rank))):
+                    if found and (not models or rank(found) < rank(models)):
                         models = found
                     if models and max(m.num_reg_images() for m in models.values()) == len(images.names):
                         break
@@ -469,7 +468,7 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
         _atomic_write_json(out / "summary.json", {**summary, "stages": stages.stages, "error": why})
         raise SfMError(f"no model could be built from {len(images.names)} images: {why} "
                        f"(mapping.min_num_matches={cfg.mapping.min_num_matches}, "
-                       f"verification.ransac_max_error={ransac_px():g} px, "
+                       f"verification.ransac_max_error={ransac_px:g} px, "
                        f"verification.min_inlier_ratio={cfg.verification.min_inlier_ratio})")
     summary["matcher"] = matcher_name
     return sorted(models.values(), key=_model_rank), db_path

@@ -128,27 +128,27 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
     `max_edge` pixels; images are processed per chunk of at most `chunk_observations` observations.
     `turns` (name -> quarter turns, `dfsfm.sfm.orientation`) turns those images upright first: the
     refiner, like the matchers, compares upright patches."""
-    turns = {int(i): turns[n] % 4 for i, n in image_names.items() if turns and turns.get(n, 0) % 4}
-    if turns:
+    turn_of = {n: turns[n] % 4 for n in image_names.values() if turns and turns.get(n, 0) % 4}
+    if turn_of:
         from .orientation import rotate_image, rotate_points, unrotate_points
 
-        sizes = {}
         plain_load, locations = load_image, np.asarray(locations, np.float64).copy()
 
         def load_image(name):
             return rotate_image(plain_load(name), turn_of.get(name, 0))
 
-        turn_of = {image_names[i]: k for i, k in turns.items()}
-        for iid, k in turns.items():
-            h, w = plain_load(image_names[iid]).shape[:2]
-            sizes[iid] = (w, h)
-            sel = image_id == iid
-            locations[sel] = rotate_points(locations[sel], k, (w, h))
+        sizes = {}  # image id -> stored (W, H) of the turned images
+        for iid, name in image_names.items():
+            if name in turn_of:
+                h, w = plain_load(name).shape[:2]
+                sizes[iid] = (w, h)
+                sel = image_id == iid
+                locations[sel] = rotate_points(locations[sel], turn_of[name], (w, h))
         refined, variance = refine_observations(net, load_image, image_names, image_id, locations, segments,
                                                 device, max_edge, chunk_observations, batch_tracks, progress)
-        for iid, k in turns.items():
+        for iid, size in sizes.items():
             sel = image_id == iid
-            refined[sel] = unrotate_points(refined[sel], k, sizes[iid])
+            refined[sel] = unrotate_points(refined[sel], turn_of[image_names[iid]], size)
         return refined, variance
     p = net.p
     refined = np.asarray(locations, np.float64).copy()
