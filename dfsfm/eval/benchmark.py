@@ -155,26 +155,10 @@ def _finite_or_none(x):
     return None if not np.isfinite(x) else float(x)
 
 
-def focal_error_pct(model, intrinsics: dict | None) -> float | None:
-    """Median over registered images of |f - f_gt| / f_gt in percent (f: the mean of fx, fy); None
-    without ground-truth intrinsics or registered images."""
-    if not intrinsics:
-        return None
-    rel = []
-    for im in model.images.values():
-        if im.cam_from_world is None or im.name not in intrinsics:
-            continue
-        K = np.asarray(intrinsics[im.name])
-        f_gt = 0.5 * (K[0, 0] + K[1, 1])
-        f = float(np.mean(model.cameras[im.camera_id].focal))
-        rel.append(abs(f - f_gt) / f_gt * 100)
-    return float(np.median(rel)) if rel else None
-
-
 def unit_metrics(unit: EvalUnit, result: RunResult, auc_thresholds, gt_cache: dict) -> dict:
     """Pose AUC, registration rate, triangulation accuracy / completeness and stage times of a run."""
     from ..sfm.colmap import read_model
-    from .poses import pairwise_pose_errors, pose_auc, registration_rate
+    from .poses import focal_error_pct, pairwise_pose_errors, pose_auc, registration_rate
     from .triangulation import accuracy_completeness, cloud_extent, umeyama
 
     final = (result.summary or {}).get("final_model", "coarse")

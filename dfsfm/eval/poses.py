@@ -62,3 +62,19 @@ def registration_rate(gt_names, est: dict) -> float:
     if not gt_names:
         raise ValueError("registration_rate: no ground-truth images")
     return 100.0 * sum(n in est for n in gt_names) / len(gt_names)
+
+
+def focal_error_pct(model, intrinsics: dict | None) -> float | None:
+    """Median over registered images of |f - f_gt| / f_gt in percent (f: the mean of fx, fy); None
+    without ground-truth intrinsics or registered images."""
+    if not intrinsics:
+        return None
+    rel = []
+    for im in model.images.values():
+        if im.cam_from_world is None or im.name not in intrinsics:
+            continue
+        K = np.asarray(intrinsics[im.name])
+        f_gt = 0.5 * (K[0, 0] + K[1, 1])
+        f = float(np.mean(model.cameras[im.camera_id].focal))
+        rel.append(abs(f - f_gt) / f_gt * 100)
+    return float(np.median(rel)) if rel else None

@@ -10,7 +10,7 @@ import numpy as np
 def gt_comparison(model_dir: Path, scene_root: Path) -> dict | None:
     """Pose errors of a model against a scene folder's poses/ (None without ground truth)."""
     from ..data.scene import SceneFormatError, read_scene
-    from ..eval.poses import pairwise_pose_errors, pose_auc
+    from ..eval.poses import focal_error_pct, pairwise_pose_errors, pose_auc
     from .colmap import read_model
 
     try:
@@ -29,11 +29,9 @@ def gt_comparison(model_dir: Path, scene_root: Path) -> dict | None:
            "median_rotation_error_deg": float(np.median(err["R"][np.isfinite(err["R"])])) if len(finite) else None,
            "max_rotation_error_deg": float(np.max(err["R"][np.isfinite(err["R"])])) if len(finite) else None,
            "median_translation_error_deg": float(np.median(err["t"][np.isfinite(err["t"])])) if len(finite) else None}
-    if scene.has_intrinsics:
-        focal_gt = {v.name: float(v.K[0, 0]) for v in scene.views}
-        rel = [abs(float(model.cameras[im.camera_id].focal[0]) - focal_gt[im.name]) / focal_gt[im.name]
-               for im in model.images.values() if im.cam_from_world is not None]
-        out["median_focal_error_pct"] = float(np.median(rel) * 100)
+    focal = focal_error_pct(model, {v.name: v.K for v in scene.views}) if scene.has_intrinsics else None
+    if focal is not None:
+        out["median_focal_error_pct"] = focal
     return out
 
 
