@@ -195,6 +195,18 @@ def test_an_upside_down_image_is_turned_and_registers(textured_scene, tmp_path):
     assert summary["coarse"]["registered_images"] == 5
 
 
+def test_global_mapper_and_its_console_report(textured_scene, tmp_path, capsys):
+    from dfsfm.sfm.report import print_summary
+
+    summary = run_sfm(sfm_config(images=str(textured_scene), output=str(tmp_path / "g"),
+                                 **{"mapping.mapper": "global"}), progress=False)
+    assert summary["coarse"]["registered_images"] == 8
+    assert summary["ground_truth"]["max_rotation_error_deg"] < 2.0
+    assert summary["thresholds_px"] == {"quantization_r": 8, "verification": 4.0, "mapping": None}
+    print_summary(summary)
+    assert "thresholds=4/- px" in capsys.readouterr().out  # GLOMAP's own mapping thresholds
+
+
 def test_sift_baseline_in_the_same_pipeline(textured_scene, tmp_path):
     summary = run_sfm(sfm_config(images=str(textured_scene), output=str(tmp_path / "sift"), matcher="sift"),
                       progress=False)

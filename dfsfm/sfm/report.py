@@ -49,14 +49,18 @@ def _model_line(label: str, c: dict) -> str:
             f"{c['mean_track_length']:.2f}  reprojection error={c['mean_reprojection_error']:.3f} px")
 
 
+def _px(value) -> str:
+    return "-" if value is None else f"{value:g}"  # None: the mapper's own thresholds (global)
+
+
 def print_summary(summary: dict, cfg=None) -> None:
     c = summary["coarse"]
     lines = [f"images      {c['registered_images']}/{summary['images']['total']} registered"
              f" ({summary['cameras']['count']} camera(s))",
              f"matcher     {summary['matcher']}  pairs={summary['pairs']}  verified={summary['verified_pairs']}"
              + (f" (weak removed={summary['weak_pairs_removed']})" if summary.get("weak_pairs_removed") else "")
-             + (f"  thresholds={summary['thresholds_px']['verification']:g}/{summary['thresholds_px']['mapping']:g} px"
-                if "thresholds_px" in summary else "")]
+             + (f"  thresholds={_px(summary['thresholds_px']['verification'])}/"
+                f"{_px(summary['thresholds_px']['mapping'])} px" if "thresholds_px" in summary else "")]
     turned = summary.get("orientation", {}).get("turned_deg")
     if turned:
         lines.append("turned      " + "  ".join(f"{n} {d}°" for n, d in turned.items()))
