@@ -8,9 +8,9 @@ import pytest
 from helpers import sfm_config as cfg
 from PIL import Image
 
-from dfsfm.sfm.colmap import camera_to_colmap
+from dfsfm.sfm.colmap import camera_to_colmap, outer_fraction
 from dfsfm.geometry import Camera
-from dfsfm.sfm.pipeline import ImageSet, SfMError, build_cameras, focal_warnings
+from dfsfm.sfm.pipeline import ImageSet, SfMError, build_cameras, distortion_choice, focal_warnings
 
 
 def write(path: Path, size, focal_35mm=None, model=None):
@@ -76,3 +76,25 @@ def test_focal_guard_flags_collapsed_and_runaway_focals():
     assert len(warnings) == 2
     assert warnings[0].startswith("camera 2") and "0.09 x" in warnings[0]
     assert warnings[1].startswith("camera 3")
+
+
+def test_distortion_is_refined_only_when_the_matches_reach_the_outer_image():
+    w, h = 640, 480
+    xs, ys = np.meshgrid(np.arange(0, w, 4.0), np.arange(0, h, 4.0))
+    uniform = [(np.stack([xs.ravel(), ys.ravel()], 1), w, h)]
+    assert outer_fraction(uniform) == pytest.approx(0.41, abs=0.01)  # outside 0.6 x the half-diagonal
+    rng = np.random.default_rng(0)
+    centred = [(np.array([w / 2, h / 2]) + rng.normal(0, 60, (500, 2)), w, h) for _ in range(3)]
+    assert outer_fraction(centred) < 0.01 and outer_fraction([]) is None
+    # a camera per image of another size: the radius is each image's own
+    assert outer_fraction([(np.array([[0.0, 0.0], [50.0, 40.0]]), 100, 80)]) == 0.5
+
+    auto = distortion_choice(cfg(), uniform)
+    assert auto == {"mode": "auto", "refined": True, "outer_fraction": pytest.approx(0.41, abs=0.01)}
+    assert distortion_choice(cfg(), centred)["refined"] is False
+    assert distortion_choice(cfg(), [])["refined"] is False  # nothing to observe it with
+    assert distortion_choice(cfg(**{"camera.distortion_min_outer": 0.0}), centred)["refined"] is True
+    assert distortion_choice(cfg(**{"camera.distortion": "refine"}), centred)["refined"] is True
+    assert distortion_choice(cfg(**{"camera.distortion": "fixed"}), uniform)["refined"] is False
+    known = distortion_choice(cfg(**{"camera.known_intrinsics": True}), uniform)
+    assert known["mode"] == "known" and known["refined"] is False

@@ -170,6 +170,37 @@ def test_bundle_adjustment_keeps_the_gauge_view(coarse):
     assert any(np.abs(rec.images[i].cam_from_world().matrix() - m).max() > 1e-9 for i, m in moved.items())
 
 
+def test_bundle_adjustment_can_hold_the_radial_distortion(coarse):
+    _, cdir = coarse
+    for refine_distortion in (False, True):
+        rec = colmap.read_reconstruction(cdir / "coarse")
+        start = {}
+        for cid in rec.cameras:  # a distortion the (pinhole) scene does not have, and a focal 3 % off
+            cam = rec.cameras[cid]
+            cam.params = [cam.params[0] * 1.03, *cam.params[1:3], 0.05]
+            rec.cameras[cid] = cam
+            start[cid] = cam.params[0]
+        colmap.bundle_adjust(rec, max_iterations=30, num_threads=1, refine_distortion=refine_distortion)
+        for cid, cam in rec.cameras.items():
+            assert abs(cam.params[0] - start[cid]) > 1e-3  # the focal length is refined either way
+            if refine_distortion:
+                assert abs(cam.params[3] - 0.05) > 1e-3
+            else:
+                assert cam.params[3] == 0.05
+
+
+def test_refinement_holds_the_distortion_it_is_told_to(scene, coarse, random_ckpt, tmp_path):
+    _, cdir = coarse
+    summary = refine_existing(scene, coarse, tmp_path / "held", **{
+        "refine.iterations": 1, "refine.ckpt": str(random_ckpt), "camera.distortion": "fixed"})
+    assert summary["cameras"]["distortion"]["mode"] == "fixed"
+    assert 0 < summary["cameras"]["distortion"]["outer_fraction"] < 1  # from the input model's tracks
+    before = colmap.read_reconstruction(cdir / "coarse").cameras
+    after = colmap.read_reconstruction(tmp_path / "held" / "refined").cameras
+    for cid, cam in after.items():
+        assert cam.params[3] == before[cid].params[3] and cam.params[0] != before[cid].params[0]
+
+
 @pytest.mark.parametrize("ablation", [{"refine.refiner": False}, {"refine.topology": False, "refine.search": 1,
                                                                     "refine.max_views": 2,
                                                                     "refine.reference": "random"},

@@ -70,6 +70,20 @@ def test_thresholds_follow_the_quantization(coarse_run, textured_scene, tmp_path
     assert summary["coarse"]["registered_images"] == 8
 
 
+def test_radial_distortion_held_or_refined(coarse_run, textured_scene, tmp_path):
+    """The textured scene's matches cover the frame (auto refines k); `fixed` holds it at 0 in the
+    mapper's bundle adjustments."""
+    summary, out = coarse_run
+    d = summary["cameras"]["distortion"]
+    assert d["mode"] == "auto" and d["refined"] is True and 0.25 <= d["outer_fraction"] < 0.5
+    assert any(abs(c.params[3]) > 0 for c in read_model(out / "coarse").cameras.values())
+    held = run_sfm(sfm_config(images=str(textured_scene), output=str(tmp_path / "fixed"),
+                              **{"camera.distortion": "fixed"}), progress=False)
+    assert held["cameras"]["distortion"]["refined"] is False
+    assert held["coarse"]["registered_images"] == 8 and held["ground_truth"]["max_rotation_error_deg"] < 2.0
+    assert all(c.params[3] == 0 for c in read_model(tmp_path / "fixed" / "coarse").cameras.values())
+
+
 def test_rerun_reuses_match_cache(coarse_run, textured_scene, caplog):
     summary, out = coarse_run
     cfg = sfm_config(images=str(textured_scene), output=str(out))
@@ -151,6 +165,9 @@ def test_unrelated_images_explain_the_failure(tmp_path):
     ({"verification.min_inlier_ratio": 1.5}, "verification.min_inlier_ratio=1.5"),
     ({"orientation.mode": "sideways"}, "orientation.mode='sideways'"),
     ({"mapping.attempts": 0}, "mapping.attempts=0"),
+    ({"camera.distortion": "maybe"}, "camera.distortion='maybe'"),
+    ({"camera.distortion_min_outer": 2}, "camera.distortion_min_outer=2"),
+    ({"verification.keep_top_k": 0}, "verification.keep_top_k=0"),
 ])
 def test_bad_config_values(tmp_path, textured_scene, override, message):
     override = {"images": str(textured_scene), **override}

@@ -274,6 +274,57 @@ def verified_pair_counts(db_path: str | Path) -> list[tuple[str, str, int]]:
     return sorted(((names[i], names[j], n) for i, j, n in verified), key=lambda r: -r[2])
 
 
+# ---- radial distortion: where it can be observed -------------------------------------------------
+OUTER_RADIUS = 0.6  # of the half-diagonal: the outer image, where radial distortion shows
+
+
+def outer_fraction(observations: list[tuple[np.ndarray, int, int]]) -> float | None:
+    """Of the observations `(xy (N, 2) dfsfm pixels, W, H)` of every image, the fraction farther than
+    `OUTER_RADIUS` x the half-diagonal from the image centre (None without observations).
+
+    A radial distortion k moves a point by k r^2 of its radius r, so observations that stay near the
+    centre cannot tell k from a change of focal length. A uniform spread over a 4:3 image puts 41 %
+    of its points in the outer image; an object in the middle of the frame a few %.
+    """
+    total = outer = 0
+    for xy, w, h in observations:
+        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        r = np.linalg.norm(xy - [(w - 1) / 2, (h - 1) / 2], axis=1)
+        outer += int((r > OUTER_RADIUS * 0.5 * np.hypot(w, h)).sum())
+        total += len(xy)
+    return outer / total if total else None
+
+
+def verified_observations(db_path: str | Path) -> list[tuple[np.ndarray, int, int]]:
+    """`(xy, W, H)` per image of the keypoints in at least one verified inlier match."""
+    with pycolmap.Database.open(str(db_path)) as db:
+        cameras = {c.camera_id: c for c in db.read_all_cameras()}
+        images = {im.image_id: im for im in db.read_all_images()}
+        used: dict[int, list] = {}
+        ids, geoms = db.read_two_view_geometries()
+        for pair_id, g in zip(ids, geoms):
+            m = np.asarray(g.inlier_matches).reshape(-1, 2)
+            for side, iid in enumerate(pycolmap.pair_id_to_image_pair(pair_id)):
+                used.setdefault(int(iid), []).append(m[:, side])
+        out = []
+        for iid, idx in used.items():
+            kp = from_colmap_xy(np.asarray(db.read_keypoints(iid))[:, :2])
+            cam = cameras[images[iid].camera_id]
+            out.append((kp[np.unique(np.concatenate(idx))], int(cam.width), int(cam.height)))
+    return out
+
+
+def model_observations(rec: pycolmap.Reconstruction) -> list[tuple[np.ndarray, int, int]]:
+    """`(xy, W, H)` per registered image of its keypoints that observe a 3D point."""
+    out = []
+    for iid in rec.reg_image_ids():
+        image = rec.images[iid]
+        cam = rec.cameras[image.camera_id]
+        xy = [p.xy for p in image.points2D if p.has_point3D()]
+        out.append((from_colmap_xy(np.asarray(xy, np.float64).reshape(-1, 2)), int(cam.width), int(cam.height)))
+    return out
+
+
 def _verified_pairs(db) -> tuple[dict[int, str], list[tuple[int, int, int]]]:
     """An open database's image names by id and its verified pairs as (image_id0, image_id1, inliers)."""
     names = {im.image_id: im.name for im in db.read_all_images()}
@@ -284,8 +335,10 @@ def _verified_pairs(db) -> tuple[dict[int, str], list[tuple[int, int, int]]]:
 
 def incremental_options(max_error: float, min_num_matches: int, refine_intrinsics: bool,
                         num_threads: int, seed: int, min_model_size: int = 3,
-                        init_min_tri_angle: float | None = None) -> pycolmap.IncrementalPipelineOptions:
-    """COLMAP's incremental mapper with the reprojection thresholds tied to `max_error` pixels."""
+                        init_min_tri_angle: float | None = None,
+                        refine_distortion: bool = True) -> pycolmap.IncrementalPipelineOptions:
+    """COLMAP's incremental mapper with the reprojection thresholds tied to `max_error` pixels;
+    `refine_distortion=False` holds the cameras' radial distortion at its initial value."""
     o = pycolmap.IncrementalPipelineOptions()
     o.min_num_matches = int(min_num_matches)
     o.min_model_size = int(min_model_size)
@@ -300,10 +353,10 @@ def incremental_options(max_error: float, min_num_matches: int, refine_intrinsic
     if init_min_tri_angle is not None:
         o.mapper.init_min_tri_angle = float(init_min_tri_angle)
     o.ba_refine_focal_length = refine_intrinsics
-    o.ba_refine_extra_params = refine_intrinsics
+    o.ba_refine_extra_params = refine_intrinsics and refine_distortion
     o.ba_refine_principal_point = False
     o.mapper.abs_pose_refine_focal_length = refine_intrinsics
-    o.mapper.abs_pose_refine_extra_params = refine_intrinsics
+    o.mapper.abs_pose_refine_extra_params = refine_intrinsics and refine_distortion
     return o
 
 
@@ -328,7 +381,7 @@ def map_incremental(db_path: str | Path, image_dir: str | Path, out_dir: str | P
 
 
 def map_global(db_path: str | Path, image_dir: str | Path, out_dir: str | Path, num_threads: int,
-               seed: int, min_num_matches: int) -> dict[int, pycolmap.Reconstruction]:
+               seed: int, min_num_matches: int, refine_distortion: bool = True) -> dict[int, pycolmap.Reconstruction]:
     """pycolmap.global_mapping (GLOMAP): rotation averaging + global positioning."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -336,6 +389,7 @@ def map_global(db_path: str | Path, image_dir: str | Path, out_dir: str | Path, 
     o.num_threads = int(num_threads)
     o.random_seed = int(seed)
     o.min_num_matches = int(min_num_matches)
+    o.mapper.bundle_adjustment.refine_extra_params = bool(refine_distortion)
     return pycolmap.global_mapping(str(db_path), str(image_dir), str(out_dir), options=o)
 
 
@@ -438,8 +492,10 @@ def farthest_views(rec: pycolmap.Reconstruction) -> tuple[int, int]:
 
 
 def bundle_adjust(rec: pycolmap.Reconstruction, refine_poses: bool = True, refine_intrinsics: bool = True,
-                  loss_scale: float = 1.0, max_iterations: int = 100, num_threads: int = -1) -> None:
-    """Bundle adjustment of all registered images and points with a Cauchy loss.
+                  loss_scale: float = 1.0, max_iterations: int = 100, num_threads: int = -1,
+                  refine_distortion: bool = True) -> None:
+    """Bundle adjustment of all registered images and points with a Cauchy loss; the radial
+    distortion is refined with the focal length unless `refine_distortion=False`.
 
     Gauge (paper supplementary, after COLMAP): the pose of one of the two farthest-apart views is
     held fixed; COLMAP's two-camera gauge then fixes one translation component of a second view.
@@ -452,7 +508,7 @@ def bundle_adjust(rec: pycolmap.Reconstruction, refine_poses: bool = True, refin
     o.ceres.solver_options.max_num_iterations = int(max_iterations)
     o.ceres.solver_options.num_threads = int(num_threads)
     o.refine_focal_length = bool(refine_intrinsics)
-    o.refine_extra_params = bool(refine_intrinsics)
+    o.refine_extra_params = bool(refine_intrinsics and refine_distortion)
     o.refine_principal_point = False
     o.refine_rig_from_world = bool(refine_poses)
     config = pycolmap.BundleAdjustmentConfig()

@@ -214,9 +214,7 @@ MAPPERS = ("incremental", "global", "known_poses")
 
 def validate_config(cfg: DictConfig) -> None:
     for key in ("r", "detector_r"):
-        r = cfg.quantization[key]
-        if not isinstance(r, (int, float)) or r < 0:
-            raise SfMError(f"quantization.{key}={r!r} must be a number >= 0 (0 disables quantization)")
+        _require(cfg, f"quantization.{key}", lambda v: v >= 0, "a number >= 0 (0 disables quantization)")
     from .refinement import RefineSettings
 
     try:
@@ -229,22 +227,50 @@ def validate_config(cfg: DictConfig) -> None:
         OrientationSettings.from_config(cfg.orientation)
     except ValueError as e:
         raise SfMError(str(e)) from e
-    a = cfg.mapping.attempts
-    if isinstance(a, bool) or not isinstance(a, int) or a < 1:
-        raise SfMError(f"mapping.attempts={a!r} must be an integer >= 1")
+    _require(cfg, "mapping.attempts", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1")
     if cfg.mapping.mapper not in MAPPERS:
         raise SfMError(f"mapping.mapper={cfg.mapping.mapper!r} is not one of {', '.join(MAPPERS)}")
     if cfg.mapping.mapper == "known_poses" and cfg.matcher.get("name") == "sift":
         raise SfMError("mapping.mapper=known_poses needs a dfsfm matcher (matcher=sift writes its own cameras)")
     for option in ("verification.ransac_max_error", "mapping.max_error"):
         pixel_threshold(OmegaConf.select(cfg, option), 0, option)
-    for key in ("min_inlier_ratio", "weak_pair_min_inlier_ratio"):
-        v = cfg.verification[key]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < 1:
-            raise SfMError(f"verification.{key}={v!r} must be a number in [0, 1)")
-    k = cfg.verification.keep_top_k
-    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
-        raise SfMError(f"verification.keep_top_k={k!r} must be an integer >= 1")
+    for option in ("verification.min_inlier_ratio", "verification.weak_pair_min_inlier_ratio"):
+        _require(cfg, option, lambda v: 0 <= v < 1, "a number in [0, 1)")
+    _require(cfg, "verification.keep_top_k", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1")
+    if cfg.camera.distortion not in DISTORTION_MODES:
+        raise SfMError(f"camera.distortion={cfg.camera.distortion!r} is not one of {', '.join(DISTORTION_MODES)}")
+    _require(cfg, "camera.distortion_min_outer", lambda v: 0 <= v <= 1, "a number in [0, 1]")
+
+
+def _require(cfg: DictConfig, option: str, ok, what: str) -> None:
+    """A numeric option (not a bool) for which `ok(value)` holds, else an error naming it."""
+    v = OmegaConf.select(cfg, option)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not ok(v):
+        raise SfMError(f"{option}={v!r} must be {what}")
+
+
+DISTORTION_MODES = ("auto", "refine", "fixed")
+
+
+def distortion_choice(cfg: DictConfig, observations) -> dict:
+    """Whether bundle adjustment refines the cameras' radial distortion (`camera.distortion`).
+
+    `auto` refines it when at least `camera.distortion_min_outer` of the observations (`(xy, W, H)`
+    per image: the verified matches, or an input model's tracks) lie in the outer image
+    (`colmap.outer_fraction`). Near the centre k and the focal length move points alike: on an
+    object in the middle of the frame (temple_sparse: 7 % outer, mobilebrick: 17 %) a free k ran to
+    -0.7 and dragged the focal 5-8 % off during refinement; held at 0, both stayed within 4 %.
+    `fixed` holds k at its initial 0, `refine` always refines it (COLMAP's behaviour).
+    """
+    from .colmap import outer_fraction
+
+    frac = outer_fraction(observations)
+    mode = str(cfg.camera.distortion)
+    refined = mode == "refine" or (mode == "auto" and frac is not None
+                                   and frac >= float(cfg.camera.distortion_min_outer))
+    if cfg.camera.known_intrinsics:
+        mode, refined = "known", False
+    return {"mode": mode, "refined": bool(refined), "outer_fraction": None if frac is None else round(frac, 4)}
 
 
 RAW_KEYPOINT_THRESHOLD_PX = 4.0  # COLMAP's default, for keypoints that are not snapped to a grid
@@ -425,6 +451,8 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
     mapping_px = pixel_threshold(cfg.mapping.max_error, cell, "mapping.max_error")
     summary["thresholds_px"] = {"quantization_r": cell, "verification": ransac_px,
                                 "mapping": None if cfg.mapping.mapper == "global" else mapping_px}  # GLOMAP: its own
+    distortion = distortion_choice(cfg, colmap.verified_observations(db_path))
+    summary["cameras"]["distortion"] = distortion
 
     with stages.stage("mapping"):
         models_dir = Path(tempfile.mkdtemp(prefix=".models-", dir=out))
@@ -439,7 +467,8 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
                 for attempts in range(1, int(cfg.mapping.attempts) + 1):
                     opts = colmap.incremental_options(
                         mapping_px, cfg.mapping.min_num_matches,
-                        refine_intrinsics=not cfg.camera.known_intrinsics, num_threads=cfg.num_threads,
+                        refine_intrinsics=not cfg.camera.known_intrinsics, refine_distortion=distortion["refined"],
+                        num_threads=cfg.num_threads,
                         seed=int(cfg.seed) + attempts - 1, min_model_size=cfg.mapping.min_model_size,
                         init_min_tri_angle=cfg.mapping.init_min_tri_angle)
                     found = colmap.map_incremental(db_path, images.image_dir, models_dir / str(attempts), opts,
@@ -451,7 +480,7 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
                 summary["mapping_attempts"] = attempts
             elif cfg.mapping.mapper == "global":
                 models = colmap.map_global(db_path, images.image_dir, models_dir, cfg.num_threads,
-                                           cfg.seed, cfg.mapping.min_num_matches)
+                                           cfg.seed, cfg.mapping.min_num_matches, distortion["refined"])
             else:  # known_poses: triangulate the verified matches with the scene's poses held fixed
                 rec = colmap.reconstruction_from_poses(
                     {cid: cam for cid, (cam, _) in cameras.items()},
@@ -511,7 +540,8 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
     if cfg.refine.input_model is not None:
         ranked, db_path = [read_input_model(cfg, images)], cfg.refine.database
         summary.update({"mode": "refine_model", "matcher": "input model", "pairs": 0, "verified_pairs": 0,
-                        "cameras": {"count": len(ranked[0].cameras), "mode": "input model"}})
+                        "cameras": {"count": len(ranked[0].cameras), "mode": "input model",
+                                    "distortion": distortion_choice(cfg, colmap.model_observations(ranked[0]))}})
     else:
         ranked, db_path = coarse_sfm(cfg, images, out, stages, summary, progress)
         summary["mode"] = "known_poses" if known_poses else "full"
@@ -537,6 +567,7 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
         try:
             history = run_refinement(rec, settings, net, images.load, db_path, out, stages,
                                      fix_poses=known_poses, fix_intrinsics=bool(cfg.camera.known_intrinsics),
+                                     refine_distortion=summary["cameras"]["distortion"]["refined"],
                                      seed=int(cfg.seed), num_threads=int(cfg.num_threads), progress=progress,
                                      turns={n: d // 90 for n, d in summary.get("orientation", {}).get("turned_deg", {}).items()})
         except RefinementError as e:

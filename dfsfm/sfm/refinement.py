@@ -294,14 +294,22 @@ def load_configured_refiner(r):
 
 def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_dir, stages,
                    fix_poses: bool = False, fix_intrinsics: bool = False, seed: int = 0,
-                   num_threads: int = -1, progress: bool = True, turns: dict[str, int] | None = None) -> list[dict]:
+                   num_threads: int = -1, progress: bool = True, turns: dict[str, int] | None = None,
+                   refine_distortion: bool = True) -> list[dict]:
     """Refine reconstruction `rec` in place; writes `out_dir/refined_iter<k>/` after each iteration
     and returns per-iteration statistics. `db_path` (or None) gives TA its correspondence graph;
-    `turns` the quarter turns that make images upright (see `refine_observations`)."""
+    `turns` the quarter turns that make images upright (see `refine_observations`);
+    `refine_distortion=False` holds the radial distortion (`pipeline.distortion_choice`)."""
     from . import colmap
 
     names = {int(i): rec.images[i].name for i in rec.images}
     history = []
+
+    def bundle_adjust():
+        colmap.bundle_adjust(rec, refine_poses=not fix_poses, refine_intrinsics=not fix_intrinsics,
+                             max_iterations=settings.ba_max_iterations, num_threads=num_threads,
+                             refine_distortion=refine_distortion)
+
     for it in range(settings.iterations):
         with stages.stage(f"refine_iter{it}"):
             stat: dict = {"iteration": it}
@@ -328,13 +336,11 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
             added = removed = 0
             with colmap.TopologyAdjuster(rec, db_path if settings.topology else None) as ta:
                 for _ in range(settings.ba_ta_rounds):
-                    colmap.bundle_adjust(rec, refine_poses=not fix_poses, refine_intrinsics=not fix_intrinsics,
-                                         max_iterations=settings.ba_max_iterations, num_threads=num_threads)
+                    bundle_adjust()
                     if settings.topology:
                         added += ta.complete_and_merge(settings.max_error)
                     removed += ta.filter(settings.max_error, settings.min_tri_angle)
-            colmap.bundle_adjust(rec, refine_poses=not fix_poses, refine_intrinsics=not fix_intrinsics,
-                                 max_iterations=settings.ba_max_iterations, num_threads=num_threads)
+            bundle_adjust()
             if rec.num_points3D() == 0:
                 raise RefinementError(f"refinement iteration {it} left no 3D point within "
                                       f"refine.max_error={settings.max_error} px")
