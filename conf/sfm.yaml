@@ -38,10 +38,10 @@ camera:
   known_intrinsics: false  # true: PINHOLE from the scene folder's intrins/, kept fixed
   focal_prior_factor: 1.2  # focal = factor * max(W, H) when EXIF has none (COLMAP's default)
   plausible_focal_ratio: [0.25, 6.0]  # refined focal / max(W, H) outside this is flagged in summary.json
-  distortion: auto      # radial distortion k: auto (refined when the matches reach the outer image) | refine | fixed (held at 0)
-  distortion_min_outer: 0.25  # auto: refined when at least this fraction of the verified matches lie beyond 0.6 x the
-                              # half-diagonal from the centre (a uniform spread puts 41 % there); near the centre k and
-                              # the focal length move points alike, and a free k drags the focal off
+  distortion: auto      # radial distortion k in refinement: auto (refined when the tracks reach the outer image, else 0) | refine | fixed (0)
+  distortion_min_outer: 0.2  # auto: refined when at least this fraction of the coarse model's observations lie beyond
+                             # 0.6 x the half-diagonal from the centre (a uniform spread puts 41 % there); near the
+                             # centre k and the focal length move points alike, and a free k drags the focal off
 
 verification:
   ransac_max_error: auto  # px, or auto: half of quantization.r (4 px for r = 8; 4 px when r = 0)

@@ -198,7 +198,9 @@ def test_refinement_holds_the_distortion_it_is_told_to(scene, coarse, random_ckp
     before = colmap.read_reconstruction(cdir / "coarse").cameras
     after = colmap.read_reconstruction(tmp_path / "held" / "refined").cameras
     for cid, cam in after.items():
-        assert cam.params[3] == before[cid].params[3] and cam.params[0] != before[cid].params[0]
+        assert before[cid].params[3] != 0  # the coarse mapping refined it
+        assert cam.params[3] == 0 and cam.params[0] != before[cid].params[0]
+    assert summary["refined"]["registered_images"] == 8
 
 
 @pytest.mark.parametrize("ablation", [{"refine.refiner": False}, {"refine.topology": False, "refine.search": 1,

@@ -70,18 +70,12 @@ def test_thresholds_follow_the_quantization(coarse_run, textured_scene, tmp_path
     assert summary["coarse"]["registered_images"] == 8
 
 
-def test_radial_distortion_held_or_refined(coarse_run, textured_scene, tmp_path):
-    """The textured scene's matches cover the frame (auto refines k); `fixed` holds it at 0 in the
-    mapper's bundle adjustments."""
+def test_distortion_decision_from_the_coarse_tracks(coarse_run):
+    """The textured scene's tracks cover the frame: refinement would refine k (auto)."""
     summary, out = coarse_run
     d = summary["cameras"]["distortion"]
-    assert d["mode"] == "auto" and d["refined"] is True and 0.25 <= d["outer_fraction"] < 0.5
-    assert any(abs(c.params[3]) > 0 for c in read_model(out / "coarse").cameras.values())
-    held = run_sfm(sfm_config(images=str(textured_scene), output=str(tmp_path / "fixed"),
-                              **{"camera.distortion": "fixed"}), progress=False)
-    assert held["cameras"]["distortion"]["refined"] is False
-    assert held["coarse"]["registered_images"] == 8 and held["ground_truth"]["max_rotation_error_deg"] < 2.0
-    assert all(c.params[3] == 0 for c in read_model(tmp_path / "fixed" / "coarse").cameras.values())
+    assert d["mode"] == "auto" and d["refined"] is True and 0.2 <= d["outer_fraction"] < 0.41
+    assert any(abs(c.params[3]) > 0 for c in read_model(out / "coarse").cameras.values())  # mapping: always
 
 
 def test_rerun_reuses_match_cache(coarse_run, textured_scene, caplog):

@@ -295,25 +295,6 @@ def outer_fraction(observations: list[tuple[np.ndarray, int, int]]) -> float | N
     return outer / total if total else None
 
 
-def verified_observations(db_path: str | Path) -> list[tuple[np.ndarray, int, int]]:
-    """`(xy, W, H)` per image of the keypoints in at least one verified inlier match."""
-    with pycolmap.Database.open(str(db_path)) as db:
-        cameras = {c.camera_id: c for c in db.read_all_cameras()}
-        images = {im.image_id: im for im in db.read_all_images()}
-        used: dict[int, list] = {}
-        ids, geoms = db.read_two_view_geometries()
-        for pair_id, g in zip(ids, geoms):
-            m = np.asarray(g.inlier_matches).reshape(-1, 2)
-            for side, iid in enumerate(pycolmap.pair_id_to_image_pair(pair_id)):
-                used.setdefault(int(iid), []).append(m[:, side])
-        out = []
-        for iid, idx in used.items():
-            kp = from_colmap_xy(np.asarray(db.read_keypoints(iid))[:, :2])
-            cam = cameras[images[iid].camera_id]
-            out.append((kp[np.unique(np.concatenate(idx))], int(cam.width), int(cam.height)))
-    return out
-
-
 def model_observations(rec: pycolmap.Reconstruction) -> list[tuple[np.ndarray, int, int]]:
     """`(xy, W, H)` per registered image of its keypoints that observe a 3D point."""
     out = []
@@ -335,10 +316,8 @@ def _verified_pairs(db) -> tuple[dict[int, str], list[tuple[int, int, int]]]:
 
 def incremental_options(max_error: float, min_num_matches: int, refine_intrinsics: bool,
                         num_threads: int, seed: int, min_model_size: int = 3,
-                        init_min_tri_angle: float | None = None,
-                        refine_distortion: bool = True) -> pycolmap.IncrementalPipelineOptions:
-    """COLMAP's incremental mapper with the reprojection thresholds tied to `max_error` pixels;
-    `refine_distortion=False` holds the cameras' radial distortion at its initial value."""
+                        init_min_tri_angle: float | None = None) -> pycolmap.IncrementalPipelineOptions:
+    """COLMAP's incremental mapper with the reprojection thresholds tied to `max_error` pixels."""
     o = pycolmap.IncrementalPipelineOptions()
     o.min_num_matches = int(min_num_matches)
     o.min_model_size = int(min_model_size)
@@ -353,10 +332,10 @@ def incremental_options(max_error: float, min_num_matches: int, refine_intrinsic
     if init_min_tri_angle is not None:
         o.mapper.init_min_tri_angle = float(init_min_tri_angle)
     o.ba_refine_focal_length = refine_intrinsics
-    o.ba_refine_extra_params = refine_intrinsics and refine_distortion
+    o.ba_refine_extra_params = refine_intrinsics
     o.ba_refine_principal_point = False
     o.mapper.abs_pose_refine_focal_length = refine_intrinsics
-    o.mapper.abs_pose_refine_extra_params = refine_intrinsics and refine_distortion
+    o.mapper.abs_pose_refine_extra_params = refine_intrinsics
     return o
 
 
@@ -381,7 +360,7 @@ def map_incremental(db_path: str | Path, image_dir: str | Path, out_dir: str | P
 
 
 def map_global(db_path: str | Path, image_dir: str | Path, out_dir: str | Path, num_threads: int,
-               seed: int, min_num_matches: int, refine_distortion: bool = True) -> dict[int, pycolmap.Reconstruction]:
+               seed: int, min_num_matches: int) -> dict[int, pycolmap.Reconstruction]:
     """pycolmap.global_mapping (GLOMAP): rotation averaging + global positioning."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -389,7 +368,6 @@ def map_global(db_path: str | Path, image_dir: str | Path, out_dir: str | Path, 
     o.num_threads = int(num_threads)
     o.random_seed = int(seed)
     o.min_num_matches = int(min_num_matches)
-    o.mapper.bundle_adjustment.refine_extra_params = bool(refine_distortion)
     return pycolmap.global_mapping(str(db_path), str(image_dir), str(out_dir), options=o)
 
 
@@ -489,6 +467,17 @@ def farthest_views(rec: pycolmap.Reconstruction) -> tuple[int, int]:
     d = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
     a, b = np.unravel_index(int(np.argmax(d)), d.shape)
     return ids[a], ids[b]
+
+
+def zero_distortion(rec: pycolmap.Reconstruction) -> None:
+    """Set every camera's distortion parameters (SIMPLE_RADIAL's k, ...) to 0."""
+    for cid in rec.cameras:
+        cam = rec.cameras[cid]
+        params = np.asarray(cam.params, np.float64).copy()
+        params[list(cam.extra_params_idxs())] = 0.0
+        cam.params = params
+        rec.cameras[cid] = cam
+    rec.update_point_3d_errors()
 
 
 def bundle_adjust(rec: pycolmap.Reconstruction, refine_poses: bool = True, refine_intrinsics: bool = True,

@@ -253,14 +253,17 @@ DISTORTION_MODES = ("auto", "refine", "fixed")
 
 
 def distortion_choice(cfg: DictConfig, observations) -> dict:
-    """Whether bundle adjustment refines the cameras' radial distortion (`camera.distortion`).
+    """Whether refinement's bundle adjustment refines the cameras' radial distortion
+    (`camera.distortion`), from `observations` (`(xy, W, H)` per image: the coarse model's tracks).
 
-    `auto` refines it when at least `camera.distortion_min_outer` of the observations (`(xy, W, H)`
-    per image: the verified matches, or an input model's tracks) lie in the outer image
-    (`colmap.outer_fraction`). Near the centre k and the focal length move points alike: on an
-    object in the middle of the frame (temple_sparse: 7 % outer, mobilebrick: 17 %) a free k ran to
-    -0.7 and dragged the focal 5-8 % off during refinement; held at 0, both stayed within 4 %.
-    `fixed` holds k at its initial 0, `refine` always refines it (COLMAP's behaviour).
+    `auto` refines it when at least `camera.distortion_min_outer` of the observations lie in the
+    outer image (`colmap.outer_fraction`), else sets it to 0 and holds it there. Near the centre k
+    and the focal length move points alike: on temple_sparse, an object in the middle of the frame
+    (3 % outer), a free k ran from -0.04 to -0.68 during refinement and the focal error grew from
+    1.3 % to 7.7 %. `fixed` always holds k at 0, `refine` always refines it (COLMAP's behaviour).
+    The coarse mapping always refines k, as COLMAP does: its check on implausible camera
+    parameters rejects wrong registrations (ALIKED on temple with k held in mapping: 16/16 images
+    registered, most of them wrong).
     """
     from .colmap import outer_fraction
 
@@ -451,8 +454,6 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
     mapping_px = pixel_threshold(cfg.mapping.max_error, cell, "mapping.max_error")
     summary["thresholds_px"] = {"quantization_r": cell, "verification": ransac_px,
                                 "mapping": None if cfg.mapping.mapper == "global" else mapping_px}  # GLOMAP: its own
-    distortion = distortion_choice(cfg, colmap.verified_observations(db_path))
-    summary["cameras"]["distortion"] = distortion
 
     with stages.stage("mapping"):
         models_dir = Path(tempfile.mkdtemp(prefix=".models-", dir=out))
@@ -467,8 +468,7 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
                 for attempts in range(1, int(cfg.mapping.attempts) + 1):
                     opts = colmap.incremental_options(
                         mapping_px, cfg.mapping.min_num_matches,
-                        refine_intrinsics=not cfg.camera.known_intrinsics, refine_distortion=distortion["refined"],
-                        num_threads=cfg.num_threads,
+                        refine_intrinsics=not cfg.camera.known_intrinsics, num_threads=cfg.num_threads,
                         seed=int(cfg.seed) + attempts - 1, min_model_size=cfg.mapping.min_model_size,
                         init_min_tri_angle=cfg.mapping.init_min_tri_angle)
                     found = colmap.map_incremental(db_path, images.image_dir, models_dir / str(attempts), opts,
@@ -480,7 +480,7 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
                 summary["mapping_attempts"] = attempts
             elif cfg.mapping.mapper == "global":
                 models = colmap.map_global(db_path, images.image_dir, models_dir, cfg.num_threads,
-                                           cfg.seed, cfg.mapping.min_num_matches, distortion["refined"])
+                                           cfg.seed, cfg.mapping.min_num_matches)
             else:  # known_poses: triangulate the verified matches with the scene's poses held fixed
                 rec = colmap.reconstruction_from_poses(
                     {cid: cam for cid, (cam, _) in cameras.items()},
@@ -540,8 +540,7 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
     if cfg.refine.input_model is not None:
         ranked, db_path = [read_input_model(cfg, images)], cfg.refine.database
         summary.update({"mode": "refine_model", "matcher": "input model", "pairs": 0, "verified_pairs": 0,
-                        "cameras": {"count": len(ranked[0].cameras), "mode": "input model",
-                                    "distortion": distortion_choice(cfg, colmap.model_observations(ranked[0]))}})
+                        "cameras": {"count": len(ranked[0].cameras), "mode": "input model"}})
     else:
         ranked, db_path = coarse_sfm(cfg, images, out, stages, summary, progress)
         summary["mode"] = "known_poses" if known_poses else "full"
@@ -558,6 +557,7 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
     if gt is not None:
         summary["ground_truth_coarse"] = gt
 
+    summary["cameras"]["distortion"] = distortion_choice(cfg, colmap.model_observations(coarse))
     final = coarse
     for old in [*out.glob("refined_iter*"), out / "refined"]:  # no stale models from an earlier run
         shutil.rmtree(old, ignore_errors=True)

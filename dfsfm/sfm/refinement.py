@@ -299,11 +299,14 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
     """Refine reconstruction `rec` in place; writes `out_dir/refined_iter<k>/` after each iteration
     and returns per-iteration statistics. `db_path` (or None) gives TA its correspondence graph;
     `turns` the quarter turns that make images upright (see `refine_observations`);
-    `refine_distortion=False` holds the radial distortion (`pipeline.distortion_choice`)."""
+    `refine_distortion=False` sets the cameras' radial distortion to 0 and holds it there
+    (`pipeline.distortion_choice`)."""
     from . import colmap
 
     names = {int(i): rec.images[i].name for i in rec.images}
     history = []
+    if not refine_distortion and not fix_intrinsics:
+        colmap.zero_distortion(rec)
 
     def bundle_adjust():
         colmap.bundle_adjust(rec, refine_poses=not fix_poses, refine_intrinsics=not fix_intrinsics,

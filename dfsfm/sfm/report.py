@@ -56,14 +56,15 @@ def _px(value) -> str:
 def _distortion(d: dict | None) -> str:
     if not d or d["mode"] == "known":
         return ""
-    outer = "" if d["outer_fraction"] is None else f", {100 * d['outer_fraction']:.0f} % of matches in the outer image"
-    return f"; radial distortion {'refined' if d['refined'] else 'held at 0'} ({d['mode']}{outer})"
+    outer = "" if d["outer_fraction"] is None else f", {100 * d['outer_fraction']:.0f} % of observations in the outer image"
+    return f"; refinement {'refines' if d['refined'] else 'holds'} radial distortion ({d['mode']}{outer})"
 
 
 def print_summary(summary: dict, cfg=None) -> None:
     c = summary["coarse"]
     lines = [f"images      {c['registered_images']}/{summary['images']['total']} registered"
-             f" ({summary['cameras']['count']} camera(s){_distortion(summary['cameras'].get('distortion'))})",
+             f" ({summary['cameras']['count']} camera(s)"
+             f"{_distortion(summary['cameras'].get('distortion')) if summary.get('refinement') else ''})",
              f"matcher     {summary['matcher']}  pairs={summary['pairs']}  verified={summary['verified_pairs']}"
              + (f" (weak removed={summary['weak_pairs_removed']})" if summary.get("weak_pairs_removed") else "")
              + (f"  thresholds={_px(summary['thresholds_px']['verification'])}/"
