@@ -189,7 +189,9 @@ def test_bundle_adjustment_can_hold_the_radial_distortion(coarse):
                 assert cam.params[3] == 0.05
 
 
-def test_refinement_holds_the_distortion_it_is_told_to(scene, coarse, random_ckpt, tmp_path):
+def test_refinement_holds_the_distortion_it_is_told_to(scene, coarse, random_ckpt, tmp_path, capsys):
+    from dfsfm.sfm.report import print_summary
+
     _, cdir = coarse
     summary = refine_existing(scene, coarse, tmp_path / "held", **{
         "refine.iterations": 1, "refine.ckpt": str(random_ckpt), "camera.distortion": "fixed"})
@@ -201,6 +203,8 @@ def test_refinement_holds_the_distortion_it_is_told_to(scene, coarse, random_ckp
         assert before[cid].params[3] != 0  # the coarse mapping refined it
         assert cam.params[3] == 0 and cam.params[0] != before[cid].params[0]
     assert summary["refined"]["registered_images"] == 8
+    print_summary(summary)
+    assert "refinement holds radial distortion (fixed, " in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("ablation", [{"refine.refiner": False}, {"refine.topology": False, "refine.search": 1,
