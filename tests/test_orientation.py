@@ -49,7 +49,7 @@ def test_turned_images_are_found(views):
     images = [views[0], rotate_image(views[1], 2), views[2], rotate_image(views[3], 1), views[4]]
     result = _estimate(images)
     assert result.rotations == {"0.png": 0, "1.png": 2, "2.png": 0, "3.png": 3, "4.png": 0}
-    assert result.relative("1.png", "3.png") == 1
+    assert (result.rotations["3.png"] - result.rotations["1.png"]) % 4 == 1  # 3 relative to 1
     assert _estimate(images, mode="upright").rotations == {f"{i}.png": 0 for i in range(5)}
 
 

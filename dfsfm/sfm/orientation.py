@@ -91,10 +91,6 @@ class OrientationResult:
     rotations: dict[str, int]  # name -> quarter turns applied before matching (0 for most)
     votes: list[tuple[str, str, int, list[int]]]  # (a, b, k*, inliers per k) of the tree's pairs
 
-    def relative(self, a: str, b: str) -> int:
-        """Quarter turns to apply to `b` so that it is upright relative to `a` as stored."""
-        return (self.rotations.get(b, 0) - self.rotations.get(a, 0)) % 4
-
 
 class _SparseXFeat:
     def __init__(self, top_k: int):

@@ -382,7 +382,8 @@ def filter_matches(cfg: DictConfig, images: ImageSet, forward: dict, backward: d
 def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, summary: dict,
                progress: bool = True):
     """Pairs, matching, filtering, quantization, database, verification and mapping; returns the
-    models COLMAP built, best first, and the database path (the `summary` is filled in)."""
+    models COLMAP built, best first, the database path and each image's quarter turns that make it
+    upright (`dfsfm.sfm.orientation`; empty for SIFT) (the `summary` is filled in)."""
     from . import colmap
     from .orientation import OrientationSettings, estimate_rotations
     from .quantization import build_keypoints, quantize_matches
@@ -394,6 +395,7 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
     db_path = out / "database.db"
     matcher_name = cfg.matcher.get("name", "unknown")
     cell = 0  # the quantization cell of the keypoints in the database (SIFT's: none)
+    turns: dict[str, int] = {}
 
     if matcher_name == "sift":
         ransac_px = pixel_threshold(cfg.verification.ransac_max_error, cell, "verification.ransac_max_error")
@@ -411,8 +413,8 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
         with stages.stage("orientation"):
             orientation = estimate_rotations(images.names, images.load, pairs,
                                              OrientationSettings.from_config(cfg.orientation), progress)
-        summary["orientation"] = {"mode": cfg.orientation.mode,
-                                  "turned_deg": {n: 90 * r for n, r in orientation.rotations.items() if r}}
+        turns = {n: r for n, r in orientation.rotations.items() if r}
+        summary["orientation"] = {"mode": cfg.orientation.mode, "turned_deg": {n: 90 * r for n, r in turns.items()}}
         with stages.stage("matching"):
             raw, backward, matcher = match_pairs(cfg, images, pairs, out, progress,
                                                  both_ways=bool(cfg.filters.mutual), orientation=orientation)
@@ -500,7 +502,7 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
                        f"verification.ransac_max_error={ransac_px:g} px, "
                        f"verification.min_inlier_ratio={cfg.verification.min_inlier_ratio})")
     summary["matcher"] = matcher_name
-    return sorted(models.values(), key=_model_rank), db_path
+    return sorted(models.values(), key=_model_rank), db_path, turns
 
 
 def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
@@ -538,11 +540,11 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
     log.info("%d images in %s", len(images.names), images.image_dir)
     scene_root = images.image_dir.parent if images.image_dir.name == "images" else None
     if cfg.refine.input_model is not None:
-        ranked, db_path = [read_input_model(cfg, images)], cfg.refine.database
+        ranked, db_path, turns = [read_input_model(cfg, images)], cfg.refine.database, {}
         summary.update({"mode": "refine_model", "matcher": "input model", "pairs": 0, "verified_pairs": 0,
                         "cameras": {"count": len(ranked[0].cameras), "mode": "input model"}})
     else:
-        ranked, db_path = coarse_sfm(cfg, images, out, stages, summary, progress)
+        ranked, db_path, turns = coarse_sfm(cfg, images, out, stages, summary, progress)
         summary["mode"] = "known_poses" if known_poses else "full"
     coarse = ranked[0]
     colmap.replace_model(coarse, out / "coarse")
@@ -569,7 +571,7 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
                                      fix_poses=known_poses, fix_intrinsics=bool(cfg.camera.known_intrinsics),
                                      refine_distortion=summary["cameras"]["distortion"]["refined"],
                                      seed=int(cfg.seed), num_threads=int(cfg.num_threads), progress=progress,
-                                     turns={n: d // 90 for n, d in summary.get("orientation", {}).get("turned_deg", {}).items()})
+                                     turns=turns)
         except RefinementError as e:
             _atomic_write_json(out / "summary.json", {**summary, "error": str(e)})
             raise SfMError(f"{e} (refine.max_error={settings.max_error}, refine.ckpt={cfg.refine.ckpt})") from e
