@@ -306,6 +306,28 @@ def model_observations(rec: pycolmap.Reconstruction) -> list[tuple[np.ndarray, i
     return out
 
 
+def verified_observations(db_path: str | Path) -> list[tuple[np.ndarray, int, int]]:
+    """`(xy, W, H)` per image of its keypoints that are an inlier of a verified pair: what mapping
+    will triangulate, before there is a model."""
+    with pycolmap.Database.open(str(db_path)) as db:
+        used: dict[int, set] = {}
+        ids, geoms = db.read_two_view_geometries()
+        for pair_id, g in zip(ids, geoms):
+            m = np.asarray(g.inlier_matches).reshape(-1, 2)
+            a, b = pycolmap.pair_id_to_image_pair(pair_id)
+            used.setdefault(int(a), set()).update(m[:, 0].tolist())
+            used.setdefault(int(b), set()).update(m[:, 1].tolist())
+        cameras = {c.camera_id: c for c in db.read_all_cameras()}
+        out = []
+        for image in db.read_all_images():
+            idx = sorted(used.get(int(image.image_id), ()))
+            if idx:
+                kp = np.asarray(db.read_keypoints(image.image_id), np.float64)[idx, :2]
+                cam = cameras[image.camera_id]
+                out.append((from_colmap_xy(kp), int(cam.width), int(cam.height)))
+        return out
+
+
 def _verified_pairs(db) -> tuple[dict[int, str], list[tuple[int, int, int]]]:
     """An open database's image names by id and its verified pairs as (image_id0, image_id1, inliers)."""
     names = {im.image_id: im.name for im in db.read_all_images()}
@@ -316,8 +338,10 @@ def _verified_pairs(db) -> tuple[dict[int, str], list[tuple[int, int, int]]]:
 
 def incremental_options(max_error: float, min_num_matches: int, refine_intrinsics: bool,
                         num_threads: int, seed: int, min_model_size: int = 3,
-                        init_min_tri_angle: float | None = None) -> pycolmap.IncrementalPipelineOptions:
-    """COLMAP's incremental mapper with the reprojection thresholds tied to `max_error` pixels."""
+                        init_min_tri_angle: float | None = None,
+                        refine_distortion: bool = True) -> pycolmap.IncrementalPipelineOptions:
+    """COLMAP's incremental mapper with the reprojection thresholds tied to `max_error` pixels;
+    `refine_distortion=False` holds the cameras' radial distortion at its database value."""
     o = pycolmap.IncrementalPipelineOptions()
     o.min_num_matches = int(min_num_matches)
     o.min_model_size = int(min_model_size)
@@ -332,10 +356,10 @@ def incremental_options(max_error: float, min_num_matches: int, refine_intrinsic
     if init_min_tri_angle is not None:
         o.mapper.init_min_tri_angle = float(init_min_tri_angle)
     o.ba_refine_focal_length = refine_intrinsics
-    o.ba_refine_extra_params = refine_intrinsics
+    o.ba_refine_extra_params = refine_intrinsics and refine_distortion
     o.ba_refine_principal_point = False
     o.mapper.abs_pose_refine_focal_length = refine_intrinsics
-    o.mapper.abs_pose_refine_extra_params = refine_intrinsics
+    o.mapper.abs_pose_refine_extra_params = refine_intrinsics and refine_distortion
     return o
 
 
@@ -360,14 +384,16 @@ def map_incremental(db_path: str | Path, image_dir: str | Path, out_dir: str | P
 
 
 def map_global(db_path: str | Path, image_dir: str | Path, out_dir: str | Path, num_threads: int,
-               seed: int, min_num_matches: int) -> dict[int, pycolmap.Reconstruction]:
-    """pycolmap.global_mapping (GLOMAP): rotation averaging + global positioning."""
+               seed: int, min_num_matches: int, refine_distortion: bool = True) -> dict[int, pycolmap.Reconstruction]:
+    """pycolmap.global_mapping (GLOMAP): rotation averaging + global positioning;
+    `refine_distortion=False` holds the radial distortion in its bundle adjustment."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     o = pycolmap.GlobalPipelineOptions()
     o.num_threads = int(num_threads)
     o.random_seed = int(seed)
     o.min_num_matches = int(min_num_matches)
+    o.mapper.bundle_adjustment.refine_extra_params = bool(refine_distortion)
     return pycolmap.global_mapping(str(db_path), str(image_dir), str(out_dir), options=o)
 
 
