@@ -38,10 +38,12 @@ camera:
   known_intrinsics: false  # true: PINHOLE from the scene folder's intrins/, kept fixed
   focal_prior_factor: 1.2  # focal = factor * max(W, H) when EXIF has none (COLMAP's default)
   plausible_focal_ratio: [0.25, 6.0]  # refined focal / max(W, H) outside this is flagged in summary.json
-  distortion: auto      # radial distortion k in refinement: auto (refined when the tracks reach the outer image, else 0) | refine | fixed (0)
-  distortion_min_outer: 0.2  # auto: refined when at least this fraction of the coarse model's observations lie beyond
-                             # 0.6 x the half-diagonal from the centre (a uniform spread puts 41 % there); near the
-                             # centre k and the focal length move points alike, and a free k drags the focal off
+  distortion: auto      # radial distortion k: auto | refine (COLMAP's behaviour) | fixed (0, in mapping and refinement).
+                        # auto holds k at 0 where the observations stay near the centre, where k and the focal length
+                        # move points alike and a free k drags the focal off; else k is refined
+  distortion_min_outer: 0.2  # auto, refinement: k refined when at least this fraction of the coarse model's observations
+                             # lie beyond 0.6 x the half-diagonal from the centre (a uniform spread puts 41 % there)
+  distortion_min_outer_mapping: 0.1  # auto, mapping (quantized keypoints only): the same on the verified matches
 
 verification:
   ransac_max_error: auto  # px, or auto: half of quantization.r (4 px for r = 8; 4 px when r = 0)

@@ -10,7 +10,7 @@ from PIL import Image
 
 from dfsfm.sfm.colmap import camera_to_colmap, outer_fraction
 from dfsfm.geometry import Camera
-from dfsfm.sfm.pipeline import ImageSet, SfMError, build_cameras, distortion_choice, focal_warnings
+from dfsfm.sfm.pipeline import ImageSet, SfMError, build_cameras, distortion_choice, distortion_mode, focal_warnings
 
 
 def write(path: Path, size, focal_35mm=None, model=None):
@@ -90,11 +90,20 @@ def test_distortion_is_refined_only_when_the_matches_reach_the_outer_image():
     assert outer_fraction([(np.array([[0.0, 0.0], [50.0, 40.0]]), 100, 80)]) == 0.5
 
     auto = distortion_choice(cfg(), uniform)
-    assert auto == {"mode": "auto", "refined": True, "outer_fraction": pytest.approx(0.41, abs=0.01)}
+    assert auto == {"refined": True, "outer_fraction": pytest.approx(0.41, abs=0.01)}
     assert distortion_choice(cfg(), centred)["refined"] is False
     assert distortion_choice(cfg(), [])["refined"] is False  # nothing to observe it with
+    # mapping has its own, lower bar; raw (not quantized) keypoints keep COLMAP's free k there
+    fifteen = [(np.array([[0.0, 0.0]] * 15 + [[w / 2, h / 2]] * 85), w, h)]  # 15 % in the outer image
+    assert distortion_choice(cfg(), fifteen)["refined"] is False
+    assert distortion_choice(cfg(), fifteen, "mapping")["refined"] is True
+    assert distortion_choice(cfg(), centred, "mapping")["refined"] is False
+    assert distortion_choice(cfg(), centred, "mapping", quantized=False)["refined"] is True
+    with pytest.raises(ValueError, match="stage='coarse'"):
+        distortion_choice(cfg(), centred, "coarse")
     assert distortion_choice(cfg(**{"camera.distortion_min_outer": 0.0}), centred)["refined"] is True
     assert distortion_choice(cfg(**{"camera.distortion": "refine"}), centred)["refined"] is True
-    assert distortion_choice(cfg(**{"camera.distortion": "fixed"}), uniform)["refined"] is False
-    known = distortion_choice(cfg(**{"camera.known_intrinsics": True}), uniform)
-    assert known["mode"] == "known" and known["refined"] is False
+    assert distortion_choice(cfg(**{"camera.distortion": "fixed"}), uniform, "mapping", False)["refined"] is False
+    known = cfg(**{"camera.known_intrinsics": True})
+    assert distortion_mode(known) == "known" and distortion_mode(cfg()) == "auto"
+    assert distortion_choice(known, uniform, "mapping", False)["refined"] is False

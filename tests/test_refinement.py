@@ -195,8 +195,10 @@ def test_refinement_holds_the_distortion_it_is_told_to(scene, coarse, random_ckp
     _, cdir = coarse
     summary = refine_existing(scene, coarse, tmp_path / "held", **{
         "refine.iterations": 1, "refine.ckpt": str(random_ckpt), "camera.distortion": "fixed"})
-    assert summary["cameras"]["distortion"]["mode"] == "fixed"
-    assert 0 < summary["cameras"]["distortion"]["outer_fraction"] < 1  # from the input model's tracks
+    d = summary["cameras"]["distortion"]
+    assert d["mode"] == "fixed" and "mapping" not in d  # an input model: no mapping here
+    assert d["refinement"]["refined"] is False
+    assert 0 < d["refinement"]["outer_fraction"] < 1  # from the input model's tracks
     before = colmap.read_reconstruction(cdir / "coarse").cameras
     after = colmap.read_reconstruction(tmp_path / "held" / "refined").cameras
     for cid, cam in after.items():
@@ -204,7 +206,7 @@ def test_refinement_holds_the_distortion_it_is_told_to(scene, coarse, random_ckp
         assert cam.params[3] == 0 and cam.params[0] != before[cid].params[0]
     assert summary["refined"]["registered_images"] == 8
     print_summary(summary)
-    assert "refinement holds radial distortion (fixed, " in capsys.readouterr().out
+    assert "radial distortion (fixed): held in refinement (" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("ablation", [{"refine.refiner": False}, {"refine.topology": False, "refine.search": 1,

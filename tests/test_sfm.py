@@ -14,8 +14,10 @@ import helpers
 from dfsfm.data.scene import read_scene
 from dfsfm.data.synthetic import SyntheticConfig, generate
 from dfsfm.eval.poses import pairwise_pose_errors
+from dfsfm.sfm import colmap
 from dfsfm.sfm.colmap import read_model
 from dfsfm.sfm.pipeline import SfMError, pixel_threshold, run_sfm
+from dfsfm.sfm.report import print_summary
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -70,12 +72,34 @@ def test_thresholds_follow_the_quantization(coarse_run, textured_scene, tmp_path
     assert summary["coarse"]["registered_images"] == 8
 
 
-def test_distortion_decision_from_the_coarse_tracks(coarse_run):
-    """The textured scene's tracks cover the frame: refinement would refine k (auto)."""
+def test_distortion_decisions_from_the_matches_and_the_coarse_tracks(coarse_run, textured_scene, tmp_path,
+                                                                   capsys):
+    """The textured scene's matches and tracks cover the frame: `auto` refines k in mapping and
+    would in refinement; with a bar above its spread, mapping holds k at 0 and still registers all."""
     summary, out = coarse_run
     d = summary["cameras"]["distortion"]
-    assert d["mode"] == "auto" and d["refined"] is True and 0.2 <= d["outer_fraction"] < 0.41
-    assert any(abs(c.params[3]) > 0 for c in read_model(out / "coarse").cameras.values())  # mapping: always
+    assert d["mode"] == "auto"
+    for stage in ("mapping", "refinement"):
+        assert d[stage]["refined"] is True and 0.2 <= d[stage]["outer_fraction"] < 0.41, d
+    assert any(abs(c.params[3]) > 0 for c in read_model(out / "coarse").cameras.values())
+    # the verified matches' keypoints: every observation of the model is one of them
+    verified = colmap.verified_observations(out / "database.db")
+    assert d["mapping"]["outer_fraction"] == pytest.approx(colmap.outer_fraction(verified), abs=1e-4)
+    pool = {tuple(np.round(xy, 3)) for xy_all, _, _ in verified for xy in xy_all}
+    tracks = [tuple(np.round(xy, 3)) for xy_all, _, _ in colmap.model_observations(
+        colmap.read_reconstruction(out / "coarse")) for xy in xy_all]
+    assert len(tracks) > 100 and all(t in pool for t in tracks)
+
+    held = run_sfm(sfm_config(images=str(textured_scene), output=str(tmp_path / "held"),
+                              match_cache=str(out / "cache"), **{"camera.distortion_min_outer_mapping": 0.45}),
+                   progress=False)
+    assert held["cameras"]["distortion"]["mapping"] == {"refined": False,
+                                                        "outer_fraction": d["mapping"]["outer_fraction"]}
+    assert held["coarse"]["registered_images"] == 8
+    assert all(c.params[3] == 0 for c in read_model(tmp_path / "held" / "coarse").cameras.values())
+    print_summary(held)  # no refinement ran: the console names the mapping's choice only
+    assert f"radial distortion (auto): held in mapping ({100 * d['mapping']['outer_fraction']:.0f} % of matches outer))" \
+        in capsys.readouterr().out
 
 
 def test_rerun_reuses_match_cache(coarse_run, textured_scene, caplog):
@@ -161,6 +185,7 @@ def test_unrelated_images_explain_the_failure(tmp_path):
     ({"mapping.attempts": 0}, "mapping.attempts=0"),
     ({"camera.distortion": "maybe"}, "camera.distortion='maybe'"),
     ({"camera.distortion_min_outer": 2}, "camera.distortion_min_outer=2"),
+    ({"camera.distortion_min_outer_mapping": -0.1}, "camera.distortion_min_outer_mapping=-0.1"),
     ({"verification.keep_top_k": 0}, "verification.keep_top_k=0"),
 ])
 def test_bad_config_values(tmp_path, textured_scene, override, message):
@@ -207,11 +232,13 @@ def test_an_upside_down_image_is_turned_and_registers(textured_scene, tmp_path):
 
 
 def test_global_mapper_and_its_console_report(textured_scene, tmp_path, capsys):
-    from dfsfm.sfm.report import print_summary
-
+    """GLOMAP, here with the radial distortion held at 0 (`camera.distortion=fixed`)."""
     summary = run_sfm(sfm_config(images=str(textured_scene), output=str(tmp_path / "g"),
-                                 **{"mapping.mapper": "global"}), progress=False)
+                                 **{"mapping.mapper": "global", "camera.distortion": "fixed"}), progress=False)
     assert summary["coarse"]["registered_images"] == 8
+    assert summary["cameras"]["distortion"]["mapping"]["refined"] is False
+    cameras = read_model(tmp_path / "g" / "coarse").cameras.values()
+    assert all(c.params[3] == 0 for c in cameras) and all(c.params[0] != 768.0 for c in cameras)  # focal refined
     assert summary["ground_truth"]["max_rotation_error_deg"] < 2.0
     assert summary["thresholds_px"] == {"quantization_r": 8, "verification": 4.0, "mapping": None}
     print_summary(summary)

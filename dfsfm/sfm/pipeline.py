@@ -239,7 +239,8 @@ def validate_config(cfg: DictConfig) -> None:
     _require(cfg, "verification.keep_top_k", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1")
     if cfg.camera.distortion not in DISTORTION_MODES:
         raise SfMError(f"camera.distortion={cfg.camera.distortion!r} is not one of {', '.join(DISTORTION_MODES)}")
-    _require(cfg, "camera.distortion_min_outer", lambda v: 0 <= v <= 1, "a number in [0, 1]")
+    for option in ("camera.distortion_min_outer", "camera.distortion_min_outer_mapping"):
+        _require(cfg, option, lambda v: 0 <= v <= 1, "a number in [0, 1]")
 
 
 def _require(cfg: DictConfig, option: str, ok, what: str) -> None:
@@ -252,28 +253,44 @@ def _require(cfg: DictConfig, option: str, ok, what: str) -> None:
 DISTORTION_MODES = ("auto", "refine", "fixed")
 
 
-def distortion_choice(cfg: DictConfig, observations) -> dict:
-    """Whether refinement's bundle adjustment refines the cameras' radial distortion
-    (`camera.distortion`), from `observations` (`(xy, W, H)` per image: the coarse model's tracks).
+def distortion_mode(cfg: DictConfig) -> str:
+    """`camera.distortion`, or `known` with `camera.known_intrinsics` (cameras held as given)."""
+    return "known" if cfg.camera.known_intrinsics else str(cfg.camera.distortion)
 
-    `auto` refines it when at least `camera.distortion_min_outer` of the observations lie in the
-    outer image (`colmap.outer_fraction`), else sets it to 0 and holds it there. Near the centre k
-    and the focal length move points alike: on temple_sparse, an object in the middle of the frame
-    (3 % outer), a free k ran from -0.04 to -0.68 during refinement and the focal error grew from
-    1.3 % to 7.7 %. `fixed` always holds k at 0, `refine` always refines it (COLMAP's behaviour).
-    The coarse mapping always refines k, as COLMAP does: its check on implausible camera
-    parameters rejects wrong registrations (ALIKED on temple with k held in mapping: 16/16 images
-    registered, most of them wrong).
+
+def distortion_choice(cfg: DictConfig, observations, stage: str = "refinement", quantized: bool = True) -> dict:
+    """Whether a stage's bundle adjustments refine the cameras' radial distortion k
+    (`camera.distortion`), from `observations` (`(xy, W, H)` per image): before mapping the
+    verified matches' keypoints (`colmap.verified_observations`), before refinement the coarse
+    model's tracks (`colmap.model_observations`).
+
+    `auto` refines k when at least a share of the observations lie in the outer image
+    (`colmap.outer_fraction`) — `camera.distortion_min_outer` in refinement,
+    `camera.distortion_min_outer_mapping` in mapping (`stage`) — else sets it to 0 and holds it
+    there. Near the centre k and the focal length move points alike: on temple_sparse, an object
+    in the middle of the frame (3 % of the model's observations outer, 7 % of the verified matches),
+    a free k ran from -0.04 to -0.68 during refinement and the focal error grew from 1.3 % to 7.7 %.
+    In mapping, `auto` holds k only for keypoints snapped to a grid (`quantized`), whose +-r/2
+    noise swamps a distortion signal; raw keypoints (SIFT, ALIKED) keep COLMAP's free k, whose
+    check on implausible camera parameters rejects wrong registrations (ALIKED on temple with k
+    held: 16/16 images registered, most of them wrong). Mapping's bar is the lower one: holding k
+    in mapping took temple's refined focal error from 5.1 % to 3.6 %, but cost the synthetic
+    texture-poor scene (16 % of its verified matches outer) pose accuracy, AUC@5 32.6 -> 20.0 on
+    average over four seeds. `fixed` always holds k at 0, `refine` always refines it (COLMAP's
+    behaviour).
     """
     from .colmap import outer_fraction
 
     frac = outer_fraction(observations)
-    mode = str(cfg.camera.distortion)
-    refined = mode == "refine" or (mode == "auto" and frac is not None
-                                   and frac >= float(cfg.camera.distortion_min_outer))
-    if cfg.camera.known_intrinsics:
-        mode, refined = "known", False
-    return {"mode": mode, "refined": bool(refined), "outer_fraction": None if frac is None else round(frac, 4)}
+    mode = distortion_mode(cfg)
+    if mode == "auto":
+        if stage not in ("mapping", "refinement"):
+            raise ValueError(f"stage={stage!r} is not mapping or refinement")
+        bar = cfg.camera.distortion_min_outer_mapping if stage == "mapping" else cfg.camera.distortion_min_outer
+        refined = not quantized or (frac is not None and frac >= float(bar))
+    else:
+        refined = mode == "refine"
+    return {"refined": bool(refined), "outer_fraction": None if frac is None else round(frac, 4)}
 
 
 RAW_KEYPOINT_THRESHOLD_PX = 4.0  # COLMAP's default, for keypoints that are not snapped to a grid
@@ -454,6 +471,9 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
     verified = colmap.verified_pair_counts(db_path)
     summary["verified_pairs"] = len(verified)
     mapping_px = pixel_threshold(cfg.mapping.max_error, cell, "mapping.max_error")
+    distortion = summary["cameras"]["distortion"] = {
+        "mode": distortion_mode(cfg),
+        "mapping": distortion_choice(cfg, colmap.verified_observations(db_path), "mapping", quantized=cell > 0)}
     summary["thresholds_px"] = {"quantization_r": cell, "verification": ransac_px,
                                 "mapping": None if cfg.mapping.mapper == "global" else mapping_px}  # GLOMAP: its own
 
@@ -472,7 +492,8 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
                         mapping_px, cfg.mapping.min_num_matches,
                         refine_intrinsics=not cfg.camera.known_intrinsics, num_threads=cfg.num_threads,
                         seed=int(cfg.seed) + attempts - 1, min_model_size=cfg.mapping.min_model_size,
-                        init_min_tri_angle=cfg.mapping.init_min_tri_angle)
+                        init_min_tri_angle=cfg.mapping.init_min_tri_angle,
+                        refine_distortion=distortion["mapping"]["refined"])
                     found = colmap.map_incremental(db_path, images.image_dir, models_dir / str(attempts), opts,
                                                    len(images.names), progress)
                     if found and (not models or rank(found) < rank(models)):
@@ -482,7 +503,8 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
                 summary["mapping_attempts"] = attempts
             elif cfg.mapping.mapper == "global":
                 models = colmap.map_global(db_path, images.image_dir, models_dir, cfg.num_threads,
-                                           cfg.seed, cfg.mapping.min_num_matches)
+                                           cfg.seed, cfg.mapping.min_num_matches,
+                                           refine_distortion=distortion["mapping"]["refined"])
             else:  # known_poses: triangulate the verified matches with the scene's poses held fixed
                 rec = colmap.reconstruction_from_poses(
                     {cid: cam for cid, (cam, _) in cameras.items()},
@@ -559,7 +581,8 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
     if gt is not None:
         summary["ground_truth_coarse"] = gt
 
-    summary["cameras"]["distortion"] = distortion_choice(cfg, colmap.model_observations(coarse))
+    distortion = summary["cameras"].setdefault("distortion", {"mode": distortion_mode(cfg)})
+    distortion["refinement"] = distortion_choice(cfg, colmap.model_observations(coarse))
     final = coarse
     for old in [*out.glob("refined_iter*"), out / "refined"]:  # no stale models from an earlier run
         shutil.rmtree(old, ignore_errors=True)
@@ -569,7 +592,7 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
         try:
             history = run_refinement(rec, settings, net, images.load, db_path, out, stages,
                                      fix_poses=known_poses, fix_intrinsics=bool(cfg.camera.known_intrinsics),
-                                     refine_distortion=summary["cameras"]["distortion"]["refined"],
+                                     refine_distortion=distortion["refinement"]["refined"],
                                      seed=int(cfg.seed), num_threads=int(cfg.num_threads), progress=progress,
                                      turns=turns)
         except RefinementError as e:

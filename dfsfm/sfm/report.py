@@ -53,18 +53,26 @@ def _px(value) -> str:
     return "-" if value is None else f"{value:g}"  # None: the mapper's own thresholds (global)
 
 
-def _distortion(d: dict | None) -> str:
+def _distortion(d: dict | None, refined: bool) -> str:
+    """`; radial distortion (auto): held in mapping (7 % of matches outer), ...`: each stage's
+    choice and the share of its observations in the outer image (`pipeline.distortion_choice`)."""
     if not d or d["mode"] == "known":
         return ""
-    outer = "" if d["outer_fraction"] is None else f", {100 * d['outer_fraction']:.0f} % of observations in the outer image"
-    return f"; refinement {'refines' if d['refined'] else 'holds'} radial distortion ({d['mode']}{outer})"
+    parts = []
+    for stage, what in (("mapping", "matches"), ("refinement", "observations")):
+        if stage not in d or (stage == "refinement" and not refined):
+            continue
+        frac = d[stage]["outer_fraction"]
+        outer = "" if frac is None else f" ({100 * frac:.0f} % of {what} outer)"
+        parts.append(f"{'refined' if d[stage]['refined'] else 'held'} in {stage}{outer}")
+    return f"; radial distortion ({d['mode']}): {', '.join(parts)}" if parts else ""
 
 
 def print_summary(summary: dict, cfg=None) -> None:
     c = summary["coarse"]
     lines = [f"images      {c['registered_images']}/{summary['images']['total']} registered"
              f" ({summary['cameras']['count']} camera(s)"
-             f"{_distortion(summary['cameras'].get('distortion')) if summary.get('refinement') else ''})",
+             f"{_distortion(summary['cameras'].get('distortion'), bool(summary.get('refinement')))})",
              f"matcher     {summary['matcher']}  pairs={summary['pairs']}  verified={summary['verified_pairs']}"
              + (f" (weak removed={summary['weak_pairs_removed']})" if summary.get("weak_pairs_removed") else "")
              + (f"  thresholds={_px(summary['thresholds_px']['verification'])}/"
