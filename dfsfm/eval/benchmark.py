@@ -51,7 +51,7 @@ CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 # out of the run's cache key).
 EVAL_ONLY_KEYS = ("dataset", "methods", "benchmark", "output", "images", "demo", "verbose", "num_threads",
                   "task", "tracks", "match_cache")
-KEY_VERSION = 2  # bump when the way a run is made changes without a config change
+KEY_VERSION = 3  # bump when the way a run is made changes without a config change
 
 
 class EvalError(RuntimeError):
