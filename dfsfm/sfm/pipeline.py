@@ -281,13 +281,13 @@ def distortion_choice(cfg: DictConfig, observations, stage: str = "refinement", 
     """
     from .colmap import outer_fraction
 
+    bars = {"mapping": cfg.camera.distortion_min_outer_mapping, "refinement": cfg.camera.distortion_min_outer}
+    if stage not in bars:
+        raise ValueError(f"stage={stage!r} is not mapping or refinement")
     frac = outer_fraction(observations)
     mode = distortion_mode(cfg)
     if mode == "auto":
-        if stage not in ("mapping", "refinement"):
-            raise ValueError(f"stage={stage!r} is not mapping or refinement")
-        bar = cfg.camera.distortion_min_outer_mapping if stage == "mapping" else cfg.camera.distortion_min_outer
-        refined = not quantized or (frac is not None and frac >= float(bar))
+        refined = not quantized or (frac is not None and frac >= float(bars[stage]))
     else:
         refined = mode == "refine"
     return {"refined": bool(refined), "outer_fraction": None if frac is None else round(frac, 4)}
