@@ -19,12 +19,29 @@ class CheckpointError(ValueError):
     """A checkpoint that is missing or was not written by train.py / export_checkpoint."""
 
 
+def _refused_global(error: Exception) -> str:
+    """The object a weights-only load refused, from torch's message (e.g. 'posix.system')."""
+    import re
+
+    m = re.search(r"Unsupported global: GLOBAL ([\w.]+)", str(error))
+    return f"refused: {m.group(1)}" if m else "refused an object"
+
+
 def _read(path: Path, option: str) -> tuple[dict, dict]:
     """(network configuration, network state dict) of either checkpoint form."""
     if not path.is_file():
         raise CheckpointError(f"{option}={path}: no such checkpoint")
+    import pickle
+
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        # tensors and plain containers only: a file that holds other objects is refused unread, so
+        # that loading a checkpoint never runs code from it
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        if "global" not in str(e).lower():  # not a pickle of objects: not a checkpoint at all
+            raise CheckpointError(f"{option}={path}: not a readable torch checkpoint ({e})") from e
+        raise CheckpointError(f"{option}={path}: not a trusted checkpoint: it holds objects other than tensors "
+                              f"and plain containers, which are not loaded ({_refused_global(e)})") from e
     except Exception as e:  # noqa: BLE001 - any unreadable file gets the same message
         raise CheckpointError(f"{option}={path}: not a readable torch checkpoint ({e})") from e
     if not isinstance(ckpt, dict):
