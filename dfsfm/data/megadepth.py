@@ -262,6 +262,24 @@ class BagSample:
     valid: np.ndarray  # (T, V) bool
     names: list[str]
 
+    def item(self) -> dict:
+        """The dataset item: images (V, 3, H, W) float [0, 1], gt / coarse (T, V, 2), valid (T, V)."""
+        import torch
+
+        return {"images": torch.from_numpy(self.images).permute(0, 3, 1, 2).float() / 255,
+                "gt": torch.from_numpy(self.gt), "coarse": torch.from_numpy(self.coarse),
+                "valid": torch.from_numpy(self.valid)}
+
+
+def stack_views(images: list[np.ndarray]) -> np.ndarray:
+    """Images of different sizes as one (V, H, W, 3) uint8 array, zero-padded at the bottom right."""
+    H = max(im.shape[0] for im in images)
+    W = max(im.shape[1] for im in images)
+    stack = np.zeros((len(images), H, W, 3), np.uint8)
+    for k, im in enumerate(images):
+        stack[k, :im.shape[0], :im.shape[1]] = im
+    return stack
+
 
 class TrackBagDataset:
     """Track bags of one or more scenes, sampled once (seeded); each item is a `BagSample` as a dict
@@ -329,21 +347,11 @@ class TrackBagDataset:
             pick = np.sort(rng.choice(len(loc), o["max_tracks"], replace=False))
             loc, valid = loc[pick], valid[pick]
         coarse = perturb(loc, valid, 0, o["perturbation"], rng)
-        H = max(im.shape[0] for im in images)
-        W = max(im.shape[1] for im in images)
-        stack = np.zeros((len(images), H, W, 3), np.uint8)
-        for k, im in enumerate(images):
-            stack[k, :im.shape[0], :im.shape[1]] = im
         names = [info.image_paths[bag[k]] for k in order]
-        return BagSample(stack, loc.astype(np.float32), coarse.astype(np.float32), valid, names)
+        return BagSample(stack_views(images), loc.astype(np.float32), coarse.astype(np.float32), valid, names)
 
     def __getitem__(self, index: int) -> dict:
-        import torch
-
-        b = self.sample(index)
-        return {"images": torch.from_numpy(b.images).permute(0, 3, 1, 2).float() / 255,
-                "gt": torch.from_numpy(b.gt), "coarse": torch.from_numpy(b.coarse),
-                "valid": torch.from_numpy(b.valid)}
+        return self.sample(index).item()
 
 
 def read_megadepth_v1(scene_dir: str | Path, sfm_dir: str | Path, model: str = "sparse/manhattan/0") -> SceneInfo:
