@@ -212,7 +212,7 @@ def test_refinement_holds_the_distortion_it_is_told_to(scene, coarse, random_ckp
 @pytest.mark.parametrize("ablation", [{"refine.refiner": False}, {"refine.topology": False, "refine.search": 1,
                                                                     "refine.max_views": 2,
                                                                     "refine.reference": "random"},
-                                      {"refine.transformer": False}])
+                                      {"refine.transformer": False}, {"refine.refiner": "ncc"}])
 def test_ablation_switches_run(scene, coarse, random_ckpt, tmp_path, ablation):
     summary = refine_existing(scene, coarse, tmp_path / "ablation",
                               **{"refine.iterations": 1, "refine.ckpt": str(random_ckpt), **ablation})
@@ -220,6 +220,8 @@ def test_ablation_switches_run(scene, coarse, random_ckpt, tmp_path, ablation):
     assert h["points"] > 100
     if ablation.get("refine.refiner") is False:
         assert "refined_observations" not in h
+    if ablation.get("refine.refiner") == "ncc":
+        assert h["refined_observations"] > 100 and h["median_keypoint_shift_px"] > 0
     if ablation.get("refine.topology") is False:
         assert h["ta_added_observations"] == 0
 
@@ -255,6 +257,7 @@ def test_known_poses_mode_keeps_poses_fixed(scene, random_ckpt, tmp_path):
     ({"refine.max_views": 1}, "refine.max_views=1"),
     ({"refine.iterations": -1}, "refine.iterations=-1"),
     ({"refine.device": "tpu"}, "refine.device='tpu'"),
+    ({"refine.refiner": "magic"}, "refine.refiner='magic'"),
     ({"refine.ckpt": "/nonexistent/refiner.pt"}, "refine.ckpt=/nonexistent/refiner.pt: no such checkpoint"),
 ])
 def test_bad_refine_options(scene, tmp_path, override, message):
@@ -276,3 +279,31 @@ def test_checkpoint_errors(tmp_path):
     bad.write_text("not torch")
     with pytest.raises(CheckpointError, match="not a readable torch checkpoint"):
         load_refiner(bad, option="refine.ckpt")
+
+
+class _Payload:
+    """An object whose unpickling runs a command (what a malicious checkpoint would hold)."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_checkpoints_never_run_code(tmp_path):
+    import pickle
+
+    marker = tmp_path / "PWNED"
+    crafted = tmp_path / "crafted.pt"
+    torch.save({"net_config": _Payload(marker), "state_dict": {}}, crafted)
+    with pytest.raises(CheckpointError, match="not a trusted checkpoint"):
+        load_refiner(crafted, option="refine.ckpt")
+    plain = tmp_path / "plain.pt"
+    plain.write_bytes(pickle.dumps({"net_config": _Payload(marker)}))
+    with pytest.raises(CheckpointError, match="refine.ckpt=.*plain.pt"):
+        load_refiner(plain, option="refine.ckpt")
+    assert not marker.exists()
+    load_refiner(None)  # the shipped checkpoint is plain tensors and containers

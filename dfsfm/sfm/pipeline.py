@@ -550,7 +550,7 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
     summary: dict = {"output": str(out)}
     settings = RefineSettings.from_config(cfg.refine)
     net = None
-    if settings.iterations and settings.refiner:
+    if settings.iterations and settings.refiner != "none":
         try:  # before the long stages: a missing checkpoint fails at once
             net = load_configured_refiner(cfg.refine)
         except ValueError as e:

@@ -30,6 +30,18 @@ from ..models.refiner import extract_patches
 log = logging.getLogger("dfsfm")
 
 REFERENCE_STRATEGIES = ("median", "smallest", "largest", "random")
+REFINERS = ("learned", "ncc", "none")
+
+
+def refiner_kind(value) -> str:
+    """`refine.refiner` as one of REFINERS (true / false are accepted for learned / none)."""
+    if value is True:
+        return "learned"
+    if value is False or value is None:
+        return "none"
+    if str(value) not in REFINERS:
+        raise ValueError(f"refine.refiner={value!r} is not one of {', '.join(REFINERS)} (or true / false)")
+    return str(value)
 
 
 @dataclass
@@ -109,6 +121,37 @@ def _chunks(segments: Segments, budget: int):
         yield start, len(sizes)
 
 
+class FeatureMemo:
+    """The refiner's feature maps of images, kept (float16) for later chunks and iterations up to
+    `max_bytes`, least recently used first out. Images do not change during refinement, so each
+    image's features are computed once per run when they all fit; float16 is also what cached
+    training features are stored as (`dfsfm.data.feature_cache`)."""
+
+    def __init__(self, max_bytes: int = 4 << 30):
+        from collections import OrderedDict
+
+        self.max_bytes, self.items, self.bytes = int(max_bytes), OrderedDict(), 0
+
+    def get(self, name: str):
+        if name not in self.items:
+            return None
+        self.items.move_to_end(name)
+        feats, s = self.items[name]
+        return feats.float(), s
+
+    def put(self, name: str, feats: torch.Tensor, s: float) -> torch.Tensor:
+        """Store `feats` (as float16) and return the stored values as float32."""
+        half = feats.half()
+        size = half.numel() * 2
+        if size <= self.max_bytes:
+            self.items[name] = (half, s)
+            self.bytes += size
+            while self.bytes > self.max_bytes:
+                _, (old, _) = self.items.popitem(last=False)
+                self.bytes -= old.numel() * 2
+        return half.float()
+
+
 def _to_tensor(image: np.ndarray, max_edge: int, device) -> tuple[torch.Tensor, float]:
     h, w = image.shape[:2]
     s = min(1.0, float(max_edge) / max(h, w)) if max_edge else 1.0
@@ -122,12 +165,16 @@ def _to_tensor(image: np.ndarray, max_edge: int, device) -> tuple[torch.Tensor, 
 def refine_observations(net, load_image, image_names: dict[int, str], image_id: np.ndarray,
                         locations: np.ndarray, segments: Segments, device="cpu", max_edge: int = 1024,
                         chunk_observations: int = 16384, batch_tracks: int = 512,
-                        progress: bool = True, turns: dict[str, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+                        progress: bool = True, turns: dict[str, int] | None = None,
+                        feature_memo: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Refined locations `(N, 2)` and variances `(N,)` (px^2; 0 for references) of the observations
     `(image_id (N,), locations (N, 2))` in original-image pixels. Features are computed at most at
     `max_edge` pixels; images are processed per chunk of at most `chunk_observations` observations.
     `turns` (name -> quarter turns, `dfsfm.sfm.orientation`) turns those images upright first: the
-    refiner, like the matchers, compares upright patches."""
+    refiner, like the matchers, compares upright patches. `feature_memo` (a `FeatureMemo`, filled
+    here; a new one of 4 GB when None) keeps the images' feature maps for later chunks and for later
+    calls with the same network (refinement iterations, benchmark rows)."""
+    feature_memo = FeatureMemo() if feature_memo is None else feature_memo
     turn_of = {n: turns[n] % 4 for n in image_names.values() if turns and turns.get(n, 0) % 4}
     if turn_of:
         from .orientation import rotate_image, rotate_points, unrotate_points
@@ -145,7 +192,8 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
                 sel = image_id == iid
                 locations[sel] = rotate_points(locations[sel], turn_of[name], (w, h))
         refined, variance = refine_observations(net, load_image, image_names, image_id, locations, segments,
-                                                device, max_edge, chunk_observations, batch_tracks, progress)
+                                                device, max_edge, chunk_observations, batch_tracks, progress,
+                                                feature_memo=feature_memo)
         for iid, size in sizes.items():
             sel = image_id == iid
             refined[sel] = unrotate_points(refined[sel], turn_of[image_names[iid]], size)
@@ -166,8 +214,13 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
         slot_scale = np.ones(len(slots))  # feature-map / original-image scale of each slot
         patches = None
         for iid in np.unique(slot_img):
-            x, s = _to_tensor(load_image(image_names[int(iid)]), max_edge, device)
-            feats = net.features(x)
+            name = image_names[int(iid)]
+            hit = feature_memo.get(name)
+            if hit is not None:
+                feats, s = hit
+            else:
+                x, s = _to_tensor(load_image(name), max_edge, device)
+                feats = feature_memo.put(name, net.features(x), s)
             sel = np.flatnonzero(slot_img == iid)
             loc = (locations[slot_obs[sel]] + 0.5) * s - 0.5
             loc_scaled[sel], slot_scale[sel] = loc, s
@@ -245,7 +298,7 @@ class RefineSettings:
     """`cfg.refine`, checked."""
 
     iterations: int
-    refiner: bool
+    refiner: str  # one of REFINERS
     max_views: int
     reference: str
     ba_ta_rounds: int
@@ -257,6 +310,7 @@ class RefineSettings:
     max_edge: int
     chunk_observations: int
     batch_tracks: int
+    feature_memory_mb: int
 
     @classmethod
     def from_config(cls, r) -> "RefineSettings":
@@ -272,15 +326,25 @@ class RefineSettings:
         need("chunk_observations", lambda v: isinstance(v, int) and v > 0, "an integer > 0")
         need("batch_tracks", lambda v: isinstance(v, int) and v > 0, "an integer > 0")
         need("max_edge", lambda v: isinstance(v, int) and v >= 0, "an integer >= 0 (0: full resolution)")
-        return cls(int(r.iterations), bool(r.refiner), int(r.max_views), str(r.reference), int(r.ba_ta_rounds),
+        need("feature_memory_mb", lambda v: isinstance(v, int) and v >= 0, "an integer >= 0 (MB; 0: keep none)")
+        return cls(int(r.iterations), refiner_kind(r.refiner), int(r.max_views), str(r.reference), int(r.ba_ta_rounds),
                    bool(r.topology), float(r.max_error), float(r.min_tri_angle), int(r.ba_max_iterations),
-                   resolve_device(str(r.device)), int(r.max_edge), int(r.chunk_observations), int(r.batch_tracks))
+                   resolve_device(str(r.device)), int(r.max_edge), int(r.chunk_observations), int(r.batch_tracks),
+                   int(r.feature_memory_mb))
 
 
 def load_configured_refiner(r):
-    """The refiner of `cfg.refine` (checkpoint, `transformer` and `search` ablation switches)."""
+    """The refiner of `cfg.refine`: the classical NCC alignment (`refine.refiner=ncc`, `refine.ncc`)
+    or a learned checkpoint with the `transformer` and `search` ablation switches; None for
+    `refine.refiner=none`."""
     from ..models.checkpoint import load_refiner
+    from ..models.ncc import NCCRefiner
 
+    kind = refiner_kind(r.refiner)
+    if kind == "none":
+        return None
+    if kind == "ncc":
+        return NCCRefiner(int(r.ncc.template), int(r.ncc.radius))
     net = load_refiner(r.ckpt, option="refine.ckpt")
     if not r.transformer:
         net.transformer = None  # correlate the backbone features directly
@@ -305,6 +369,7 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
 
     names = {int(i): rec.images[i].name for i in rec.images}
     history = []
+    memo = FeatureMemo(settings.feature_memory_mb << 20)  # the images' features, once per run
     if not refine_distortion and not fix_intrinsics:
         colmap.zero_distortion(rec)
 
@@ -328,7 +393,7 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
                 segments = build_segments(starts, refs, settings.max_views)
                 xy, _ = refine_observations(net, load_image, names, obs.image_id, inp, segments,
                                             settings.device, settings.max_edge, settings.chunk_observations,
-                                            settings.batch_tracks, progress, turns)
+                                            settings.batch_tracks, progress, turns, feature_memo=memo)
                 colmap.set_keypoints(rec, obs.image_id, obs.point2D_idx, xy)
                 shift = np.linalg.norm(xy - obs.xy, axis=1)
                 stat.update({"tracks": int(len(starts) - 1), "segments": int(len(segments.obs)),
