@@ -2,7 +2,8 @@
 
 With no arguments it runs the embedded default (two small synthetic scenes, generated once) and
 prints the table. `python eval.py -m quantization.r=8,4` sweeps (Hydra multirun).
-`python eval.py task=tracks tracks.ckpt=PATH` evaluates a refiner checkpoint on synthetic track bags.
+`python eval.py task=tracks [tracks.ckpt=PATH]` evaluates a refiner on real ground-truth tracks and
+synthetic track bags.
 """
 
 import logging
@@ -14,7 +15,7 @@ from omegaconf import DictConfig
 from dfsfm.eval.benchmark import EvalError, evaluate, register_resolvers
 from dfsfm.eval.datasets import DatasetError
 from dfsfm.eval.report import print_results
-from dfsfm.eval.tracks import TrackEvalError, evaluate_tracks, print_tracks
+from dfsfm.eval.tracks import TrackEvalError, run_track_benchmarks, track_report
 
 log = logging.getLogger("dfsfm")
 
@@ -29,7 +30,7 @@ def main(cfg: DictConfig) -> None:
         sys.exit(1)
     try:
         if cfg.task == "tracks":
-            print_tracks(evaluate_tracks(cfg))
+            print(track_report(run_track_benchmarks(cfg)))
             return
         results = evaluate(cfg)
     except (EvalError, DatasetError, TrackEvalError) as e:

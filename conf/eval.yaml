@@ -10,7 +10,7 @@ defaults:
   - _self_
   - optional experiment: null   # conf/experiment/ (e.g. experiment=ablation_quantization)
 
-task: sfm                # sfm: the SfM benchmark; tracks: a refiner checkpoint on synthetic track bags
+task: sfm                # sfm: the SfM benchmark; tracks: a refiner on real ground-truth tracks and synthetic track bags
 output: outputs/eval/${dataset.name}   # report folder (in a multirun: each job's own folder)
 
 benchmark:
@@ -30,9 +30,30 @@ hydra:
   job:
     chdir: false
 
-tracks:                  # task=tracks
+tracks:                  # task=tracks (dfsfm/eval/tracks.py)
   ckpt: null             # a checkpoint written by train.py (or exported); null: the shipped one
-  transformer: true      # false: correlate the backbone features directly (ablation)
+  transformer: true      # false: correlate the backbone features directly (ablation; synthetic bags)
+  real:                  # real ground-truth tracks: SIFT triangulated with the known poses held fixed
+    enabled: true
+    scenes:              # calibrated scene folders (or dataset=scene_folder dataset.root=... dataset.scenes=[...])
+      - ../shared/data/temple_sparse
+      - ../shared/data/mobilebrick
+      - ../shared/data/lund_door
+      - ../shared/data/entry_p10
+    skip_missing: true   # leave out listed folders that do not exist
+    max_edge: 1024       # images at most this size; errors are in these pixels
+    min_views: 3
+    max_error: 0.7       # px: every observation of a ground-truth track reprojects within this
+    max_tracks: 2000     # per scene (null: all)
+    perturbation: 4.0    # +-P px per axis (4: the largest per-axis error of r = 8 quantization)
+    seed: 0
+    max_views: 16        # track segments, as refine.max_views
+    protocols: [reference_fixed, all_perturbed]
+    rows: [input, ncc, refiner, refiner_search, refiner_no_transformer]
+    search: 7            # the refiner_search row's reference search w (the refiner row: 1, the reference stays)
+    ncc: {template: 15, radius: 7}
+    cache_dir: outputs/real_tracks_cache
+  synthetic: true        # also the synthetic track bags below
   seeds: [300]           # synthetic scene seeds (never used in training: train uses 100.., val 200..)
   variants: [textured, texture_poor]
   seed: 0                # bag sampling and perturbation

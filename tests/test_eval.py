@@ -108,8 +108,12 @@ def test_experiment_configs_compose():
     cfgs = {k: method_config(design, v) for k, v in design.methods.items()}
     assert not cfgs["no_refiner"].refine.refiner and cfgs["no_search"].refine.search == 1
     assert not cfgs["no_topology"].refine.topology and cfgs["views4"].refine.max_views == 4
-    assert list(eval_config(["experiment=baselines"]).methods) == ["sift", "aliked_lightglue", "dfsfm_coarse",
-                                                                   "dfsfm_refined"]
+    base = eval_config(["experiment=baselines"])
+    assert list(base.methods) == ["sift", "aliked_lightglue", "dfsfm_unquantized", "dfsfm_coarse", "dfsfm_ncc",
+                                  "dfsfm_refined"]
+    raw = method_config(base, base.methods.dfsfm_unquantized)
+    assert raw.quantization.r == 0 and raw.refine.iterations == 0
+    assert method_config(base, base.methods.dfsfm_ncc).refine.refiner == "ncc"
     for name in ("scene_folder", "texture_poor", "eth3d", "imc", "synthetic"):
         assert eval_config([f"dataset={name}"]).dataset.name == name
 

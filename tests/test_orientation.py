@@ -6,7 +6,7 @@ import pytest
 from dfsfm.data.images import load_image
 from dfsfm.data.synthetic import SyntheticConfig, generate
 from dfsfm.sfm.orientation import (OrientationSettings, estimate_rotations, rotate_image, rotate_points,
-                                   unrotate_points)
+                                   turns_from_poses, unrotate_points)
 
 
 @pytest.mark.parametrize("k", [0, 1, 2, 3, 5, -1])
@@ -20,6 +20,33 @@ def test_points_follow_the_pixels(k):
     assert np.allclose(q, qi)
     assert np.array_equal(turned[qi[:, 1], qi[:, 0]], image[pts[:, 1].astype(int), pts[:, 0].astype(int)])
     assert np.allclose(unrotate_points(q, k, (11, 7)), pts)
+
+
+def _ring(yaws_deg, rolls_deg):
+    """cam_from_world rotations of cameras looking horizontally (world up = +z) at `yaws`, each
+    rolled about its optical axis by `rolls` (the image's up then points along (sin r, -cos r))."""
+    out = []
+    for yaw, roll in zip(np.radians(yaws_deg), np.radians(rolls_deg)):
+        z = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        y = np.array([0.0, 0.0, -1.0])
+        R = np.stack([np.cross(y, z), y, z])
+        c, s = np.cos(roll), np.sin(roll)
+        out.append(np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ R)
+    return np.stack(out)
+
+
+def test_turns_from_known_poses():
+    yaws = np.linspace(0, 150, 8)
+    rolls = [0, 0, 180, 0, 90, 0, -90, 12]  # up pointing down / right / left; a small tilt stays
+    assert turns_from_poses(_ring(yaws, rolls)).tolist() == [0, 0, 2, 0, 1, 0, 3, 0]
+    # turning an image by its turn makes its up direction point up, in rotate_points' convention
+    R = _ring([0.0], [90.0])
+    up = R[0] @ np.array([0.0, 0.0, 1.0])
+    k = int(turns_from_poses(np.concatenate([_ring([10.0, 20.0], [0, 0]), R]))[-1])
+    a, b = rotate_points(np.array([[50.0, 50.0], [50 + up[0], 50 + up[1]]]), k, (100, 100))
+    assert np.allclose(b - a, [0, -1], atol=1e-9)
+    # a rig mounted all upside down is mutually upright already
+    assert turns_from_poses(_ring(yaws, [180] * 8)).tolist() == [0] * 8
 
 
 @pytest.fixture(scope="module")

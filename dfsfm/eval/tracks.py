@@ -1,9 +1,21 @@
-"""Track-refinement evaluation: a refiner checkpoint on freshly generated synthetic track bags.
+"""Track-refinement evaluation: a refiner on real ground-truth tracks and on synthetic track bags.
 
-`python eval.py task=tracks tracks.ckpt=PATH [tracks.seeds=[300]]` generates scenes of the given
-seeds (textured and texture-poor; use seeds never used in training), samples bags, runs the
-refiner and reports the track error before (the perturbed input) and after refinement: mean,
-median and the fraction of query observations within 1 px.
+`python eval.py task=tracks` runs two benchmarks (`tracks.real`, `tracks.synthetic`):
+
+- **Real tracks** (`evaluate_real_tracks`): on calibrated scene folders (images, intrins/, poses/;
+  `tracks.real.scenes`, or `dataset=scene_folder dataset.root=... dataset.scenes=[...]`), ground-truth
+  tracks are COLMAP SIFT features triangulated with the known poses held fixed
+  (`dfsfm.data.real_tracks`). Two protocols: `reference_fixed` (the queries perturbed uniformly by up
+  to +-P px per axis, the reference at its ground truth; error of each refined query to its ground
+  truth) and `all_perturbed` (every view perturbed, as SfM feeds the refiner: the refined track is
+  triangulated with the ground-truth poses; its reprojection error measures multi-view consistency,
+  and its error to the ground-truth projections how far the whole track drifted). Rows: the input,
+  the classical NCC baseline (`dfsfm.models.ncc`), the refiner with the reference fixed (centre
+  candidate), with its reference search, and without its transformer.
+- **Synthetic bags** (`evaluate_tracks`): freshly generated scenes of seeds never used in training,
+  textured and texture-poor; the track error before and after refinement.
+
+All real-track errors are in pixels of the images at `tracks.real.max_edge`.
 """
 
 from __future__ import annotations
@@ -68,10 +80,263 @@ def _stats(err: np.ndarray) -> dict:
             "observations": int(len(err))}
 
 
-def print_tracks(results: dict) -> None:
-    print("| variant | bags | observations | mean before | median before | <1px before | mean after | median after | <1px after |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+def synthetic_table(results: dict) -> str:
+    lines = ["**synthetic track bags** (px)", "",
+             "| variant | bags | observations | mean before | median before | <1px before | mean after | median after | <1px after |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for variant, r in results.items():
         b, a = r["before"], r["after"]
-        print(f"| {variant} | {r['bags']} | {b['observations']} | {b['mean']:.2f} | {b['median']:.2f} | "
-              f"{100 * b['within_1px']:.1f}% | {a['mean']:.2f} | {a['median']:.2f} | {100 * a['within_1px']:.1f}% |")
+        lines.append(f"| {variant} | {r['bags']} | {b['observations']} | {b['mean']:.2f} | {b['median']:.2f} | "
+                     f"{100 * b['within_1px']:.1f}% | {a['mean']:.2f} | {a['median']:.2f} | {100 * a['within_1px']:.1f}% |")
+    return "\n".join(lines) + "\n"
+
+
+# ---- real ground-truth tracks ------------------------------------------------------------------
+PROTOCOLS = ("reference_fixed", "all_perturbed")
+ROWS = ("input", "ncc", "refiner", "refiner_search", "refiner_no_transformer")
+
+
+def _refiner_for_row(row: str, ckpt, ncc_cfg: dict, search: int = 7):
+    """The refiner of a table row, or None for the input row; `search` is the reference search
+    width of the `refiner_search` row."""
+    from ..models.ncc import NCCRefiner
+
+    if row == "input":
+        return None
+    if row == "ncc":
+        return NCCRefiner(**ncc_cfg)
+    net = load_refiner(ckpt)
+    if row == "refiner":
+        net.w = 1  # the reference stays at its location (the centre candidate)
+    elif row == "refiner_no_transformer":
+        net.w, net.transformer = 1, None
+    elif row == "refiner_search":
+        if search < 1 or search % 2 == 0 or search > net.p:
+            raise TrackEvalError(f"tracks.real.search={search} must be odd, >= 1 and <= the patch size {net.p}")
+        net.w = search
+    else:
+        raise TrackEvalError(f"tracks.real.rows: {row!r} is not one of {', '.join(ROWS)}")
+    return net
+
+
+def track_segments(rt, max_views: int = 16):
+    """Reference views (median depth / focal, as refinement chooses them) and the refiner's track
+    segments of `rt` (`dfsfm.data.real_tracks.RealTracks`)."""
+    from ..sfm.refinement import build_segments, select_references
+
+    R, t = rt.poses[:, :3, :3], rt.poses[:, :3, 3]
+    point_of = np.repeat(np.arange(rt.num_tracks), np.diff(rt.track_start))
+    cam = np.einsum("nij,nj->ni", R[rt.obs_image], rt.points[point_of]) + t[rt.obs_image]
+    scale = cam[:, 2] / rt.K[rt.obs_image, 0, 0]
+    refs = select_references(scale, rt.track_start, "median")
+    return refs, build_segments(rt.track_start, refs, max_views)
+
+
+def triangulated_reprojection(rt, xy: np.ndarray) -> np.ndarray:
+    """Each observation's distance to the projection of its track triangulated (DLT) from `xy (M, 2)`
+    with the ground-truth cameras."""
+    from ..geometry.triangulation import triangulate_dlt
+
+    P = np.einsum("nij,njk->nik", rt.K, rt.poses[:, :3, :])  # (I, 3, 4)
+    err = np.empty(len(xy))
+    lengths = np.diff(rt.track_start)
+    for n in np.unique(lengths):  # tracks of one length at a time, batched
+        tracks = np.flatnonzero(lengths == n)
+        idx = rt.track_start[tracks][:, None] + np.arange(n)  # (T_n, n)
+        X = triangulate_dlt(P[rt.obs_image[idx]], xy[idx])  # (T_n, 3)
+        Xh = np.concatenate([X, np.ones((len(X), 1))], -1)
+        proj = np.einsum("tnij,tj->tni", P[rt.obs_image[idx]], Xh)
+        uv = proj[..., :2] / proj[..., 2:3]
+        err[idx] = np.linalg.norm(uv - xy[idx], axis=-1)
+    return err
+
+
+def refine_real(net, rt, locations: np.ndarray, segments, progress: bool = False,
+                batch_tracks: int = 128, feature_memo=None) -> np.ndarray:
+    """`net`'s refined locations of every observation of `rt` from `locations (M, 2)`; images that
+    the ground-truth poses show rolled against the others are turned upright first, as SfM's
+    orientation estimate does."""
+    from ..sfm.orientation import turns_from_poses
+    from ..sfm.refinement import refine_observations
+
+    names = dict(enumerate(rt.names))
+    index = {n: i for i, n in enumerate(rt.names)}
+    turns = dict(zip(rt.names, (int(k) for k in turns_from_poses(rt.poses))))
+    xy, _ = refine_observations(net, lambda name: rt.load_image(index[name]), names, rt.obs_image, locations,
+                                segments, device="cpu", max_edge=0, batch_tracks=batch_tracks, progress=progress,
+                                turns=turns, feature_memo=feature_memo)
+    return xy
+
+
+def error_stats(err: np.ndarray, seconds: float | None = None) -> dict:
+    out = {"median": float(np.median(err)), "mean": float(err.mean()),
+           **{f"within_{t}px": float((err < t).mean()) for t in (0.5, 1, 2)}, "observations": int(len(err))}
+    if seconds is not None:
+        out["seconds"] = float(seconds)
+    return out
+
+
+def evaluate_real_scene(rt, rows, protocols, ckpt=None, perturbation: float = 4.0, seed: int = 0,
+                        max_views: int = 16, ncc_cfg: dict | None = None, progress: bool = True,
+                        search: int = 7) -> dict:
+    """{protocol: {row: stats}} on one scene's ground-truth tracks `rt` (see the module docstring).
+    `reference_fixed` rows hold the error of the refined queries; `all_perturbed` rows the
+    reprojection error of the triangulated refined tracks (`reprojection`) and every observation's
+    error to its ground truth (`gt`)."""
+    import time
+
+    for p in protocols:
+        if p not in PROTOCOLS:
+            raise TrackEvalError(f"tracks.real.protocols: {p!r} is not one of {', '.join(PROTOCOLS)}")
+    refs, segments = track_segments(rt, max_views)
+    rng = np.random.default_rng(seed)
+    noise = rng.uniform(-perturbation, perturbation, size=rt.obs_xy.shape)
+    is_query = np.ones(len(rt.obs_xy), bool)
+    is_query[refs] = False
+    inputs = {"reference_fixed": rt.obs_xy + noise * is_query[:, None], "all_perturbed": rt.obs_xy + noise}
+    out = {p: {} for p in protocols}
+    from ..sfm.refinement import FeatureMemo
+
+    memos = {"ncc": FeatureMemo(), "learned": FeatureMemo(8 << 30)}  # shared by the rows of one backbone
+    for row in rows:
+        net = _refiner_for_row(row, ckpt, ncc_cfg or {}, search)
+        memo = memos["ncc" if row == "ncc" else "learned"]
+        for p in protocols:
+            t0 = time.perf_counter()
+            xy = inputs[p] if net is None else refine_real(net, rt, inputs[p], segments, progress, feature_memo=memo)
+            seconds = time.perf_counter() - t0
+            gt_err = np.linalg.norm(xy - rt.obs_xy, axis=1)
+            if p == "reference_fixed":
+                out[p][row] = error_stats(gt_err[is_query], seconds)
+            else:
+                out[p][row] = {"reprojection": error_stats(triangulated_reprojection(rt, xy), seconds),
+                               "gt": error_stats(gt_err)}
+    return out
+
+
+def real_scene_folders(cfg: DictConfig) -> list[Path]:
+    """The scene folders of the real-track benchmark: `dataset.root` / `dataset.scenes` with
+    `dataset=scene_folder`, else `tracks.real.scenes` (missing ones skipped when
+    `tracks.real.skip_missing`)."""
+    r = cfg.tracks.real
+    ds = cfg.get("dataset")
+    if ds is not None and ds.get("type") == "scene_folder":
+        root = Path(str(ds.root)).expanduser()
+        names = list(ds.scenes) if ds.get("scenes") else sorted(p.name for p in root.iterdir() if (p / "poses").is_dir())
+        folders = [root / n for n in names]
+        skip = False
+    else:
+        folders = [Path(str(s)).expanduser() for s in r.scenes]
+        skip = bool(r.skip_missing)
+    out = []
+    for f in folders:
+        if not f.is_dir():
+            if skip:
+                continue
+            raise TrackEvalError(f"tracks: scene folder {f} does not exist")
+        out.append(f)
+    return out
+
+
+def evaluate_real_tracks(cfg: DictConfig, progress: bool = True) -> dict:
+    """`cfg.tracks.real` on every scene folder -> {scene: {"tracks": T, "observations": M,
+    protocol: {row: stats}}}."""
+    from ..data.real_tracks import RealTracksError, build_real_tracks
+
+    t, r = cfg.tracks, cfg.tracks.real
+    folders = real_scene_folders(cfg)
+    if not folders:
+        raise TrackEvalError("tracks: no real scene folder found (tracks.real.scenes, or dataset=scene_folder "
+                             "dataset.root=...); tracks.real.enabled=false runs the synthetic bags only")
+    ncc_cfg = OmegaConf.to_container(r.ncc, resolve=True)
+    out = {}
+    for folder in folders:
+        try:
+            rt = build_real_tracks(folder, max_edge=int(r.max_edge), min_views=int(r.min_views),
+                                   max_error=float(r.max_error), max_tracks=r.max_tracks,
+                                   cache_dir=r.cache_dir, progress=progress)
+        except RealTracksError as e:
+            raise TrackEvalError(str(e)) from e
+        if rt.num_tracks == 0:
+            raise TrackEvalError(f"{folder}: no ground-truth track passed tracks.real.max_error={r.max_error} px")
+        res = evaluate_real_scene(rt, list(r.rows), list(r.protocols), t.ckpt, float(r.perturbation),
+                                  int(r.seed), int(r.max_views), ncc_cfg, progress, int(r.search))
+        out[folder.name] = {"tracks": rt.num_tracks, "observations": rt.num_observations, **res}
+    return out
+
+
+def _mean_over_scenes(results: dict, protocol: str, row: str, key: str | None) -> dict:
+    """Observation-weighted mean of a row's stats over scenes (median: the median of the medians)."""
+    stats = [s[protocol][row] if key is None else s[protocol][row][key] for s in results.values()]
+    n = np.array([st["observations"] for st in stats], float)
+    out = {k: float(np.average([st[k] for st in stats], weights=n)) for k in stats[0]
+           if k not in ("observations", "median")}
+    out["median"] = float(np.median([st["median"] for st in stats]))
+    out["observations"] = int(n.sum())
+    return out
+
+
+def real_tracks_tables(results: dict) -> str:
+    """Markdown tables: per protocol, one row per (scene, method), and the mean over scenes."""
+    lines = []
+    scenes = list(results)
+    first = results[scenes[0]]
+    for p in PROTOCOLS:
+        if p not in first:
+            continue
+        parts = [None] if p == "reference_fixed" else ["reprojection", "gt"]
+        for part in parts:
+            title = {None: "reference fixed: refined queries vs ground truth",
+                     "reprojection": "all views perturbed: reprojection error of the triangulated refined track",
+                     "gt": "all views perturbed: refined observations vs ground truth"}[part]
+            lines += [f"**{title}** (px)", "",
+                      "| scene | method | median | mean | <0.5px | <1px | <2px | observations | seconds |",
+                      "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+            for scene in scenes + ["mean"]:
+                for row in first[p]:
+                    if scene == "mean":
+                        st = _mean_over_scenes(results, p, row, part) if len(scenes) > 1 else None
+                        if st is None:
+                            continue
+                        sec = sum((results[s][p][row] if part is None else results[s][p][row]["reprojection"])
+                                  .get("seconds", 0.0) for s in scenes)
+                    else:
+                        st = results[scene][p][row] if part is None else results[scene][p][row][part]
+                        full = results[scene][p][row] if part is None else results[scene][p][row]["reprojection"]
+                        sec = full.get("seconds", 0.0)
+                    lines.append(f"| {scene} | {row} | {st['median']:.2f} | {st['mean']:.2f} | "
+                                 f"{100 * st['within_0.5px']:.1f}% | {100 * st['within_1px']:.1f}% | "
+                                 f"{100 * st['within_2px']:.1f}% | {st['observations']} | {sec:.1f} |")
+            lines.append("")
+    return "\n".join(lines)
+
+
+def run_track_benchmarks(cfg: DictConfig, progress: bool = True) -> dict:
+    """`eval.py task=tracks`: the real-track and synthetic-bag benchmarks that are enabled; writes
+    `tracks.md` and `tracks.json` into `cfg.output` and returns {"real": ..., "synthetic": ...}."""
+    import json
+    import os
+
+    out = {}
+    if cfg.tracks.real.enabled:
+        out["real"] = evaluate_real_tracks(cfg, progress)
+    if cfg.tracks.synthetic:
+        out["synthetic"] = evaluate_tracks(cfg, progress)
+    if not out:
+        raise TrackEvalError("tracks: tracks.real.enabled and tracks.synthetic are both false")
+    folder = Path(str(cfg.output))
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, text in (("tracks.md", track_report(out)), ("tracks.json", json.dumps(out, indent=1))):
+        tmp = folder / (name + ".tmp")
+        tmp.write_text(text)
+        os.replace(tmp, folder / name)
+    return out
+
+
+def track_report(results: dict) -> str:
+    parts = []
+    if "real" in results:
+        parts.append(real_tracks_tables(results["real"]))
+    if "synthetic" in results:
+        parts.append(synthetic_table(results["synthetic"]))
+    return "\n".join(parts)

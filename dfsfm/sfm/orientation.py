@@ -61,6 +61,27 @@ def unrotate_points(points: np.ndarray, k: int, size: tuple[int, int]) -> np.nda
     return rotate_points(points, (4 - k % 4) % 4, turned)
 
 
+def turns_from_poses(cam_from_world: np.ndarray) -> np.ndarray:
+    """Quarter turns `(N,)` that make images of known rotations `cam_from_world (N, 3, 3 or 4)`
+    mutually upright: the mean of the cameras' up directions (their -y axes in the world) is taken
+    as up, and each image is turned so that it points as nearly up as a quarter turn allows. A
+    collection taken all upright, or all upside down (a rig mounted upside down), gets no turns."""
+    R = np.asarray(cam_from_world, np.float64)[:, :3, :3]
+    up = -R[:, 1, :].mean(0)  # rows of R are the camera axes in world coordinates
+    up = up / max(np.linalg.norm(up), 1e-12)
+    d = np.einsum("nij,j->ni", R, up)[:, :2]  # up in each image plane (x right, y down)
+    turns = np.zeros(len(R), np.int64)
+    for n, v in enumerate(d):
+        best = -np.inf
+        for k in range(4):  # a direction (dx, dy) is (dy, -dx) after one counter-clockwise turn
+            w = v.copy()
+            for _ in range(k):
+                w = np.array([w[1], -w[0]])
+            if -w[1] > best + 1e-9:
+                best, turns[n] = -w[1], k
+    return turns
+
+
 @dataclass
 class OrientationSettings:
     mode: str = "auto"
