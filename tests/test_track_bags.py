@@ -151,3 +151,49 @@ def test_depth_warped_covisibility_without_point_sets(synthetic):
     assert len(ds) > 0 and len(ds.sample(0).gt) > 0
     with pytest.raises(TrackDataError, match="covisibility=points"):
         TrackBagDataset([copy.deepcopy(bare)], bags_per_scene=1, covisibility="points")
+
+
+def test_datamodule_mixes_real_homography_and_synthetic_sources(tmp_path):
+    """data=mixed-style set-up: every source yields bags, weights decide the share drawn, a weight of
+    0 leaves a source out, and a validation scene is never trained on."""
+    import torch
+
+    from dfsfm.data.datamodule import TrackBagDataModule
+
+    scenes = tmp_path / "real"
+    for seed in (5, 6):
+        generate(SyntheticConfig(out=str(scenes / f"s{seed}"), seed=seed, num_views=5, width=256, height=192,
+                                 orbit_arc_deg=100.0, ply=False, megadepth=False), progress=False)
+    photo = tmp_path / "photo.png"
+    import cv2
+
+    rng = np.random.default_rng(0)
+    cv2.imwrite(str(photo), cv2.resize(rng.integers(0, 255, (60, 80, 3), dtype=np.uint8), (320, 240)))
+    real = {"train": [str(scenes)], "val": [str(scenes / "s6")], "cache_dir": str(tmp_path / "cache")}
+    homography = {"photos": [str(photo)], "bags": 6, "val_bags": 2, "size": [160, 120]}
+    dm = TrackBagDataModule(real=real, homography=homography, weights={"real": 1.0, "homography": 3.0},
+                            bags_per_scene=4, val_bags_per_scene=2, max_tracks=16, max_views=3, perturbation=4.0,
+                            batch_size=1)
+    dm.setup()
+    parts = dm.parts["train"]
+    assert set(parts) == {"real", "homography"}
+    assert [t.scene for t in parts["real"].tracks] == ["s5"]  # s6 is the validation scene
+    assert [t.scene for t in dm.parts["val"]["real"].tracks] == ["s6"]
+    n_real = len(parts["real"])
+    drawn = [int(i) for i in dm.train_dataloader().sampler]
+    share = np.mean([i >= n_real for i in drawn])  # ConcatDataset: real first, then homography
+    assert len(drawn) == len(dm.datasets["train"]) and 0.5 <= share <= 1.0
+    for batch in dm.train_dataloader():
+        assert batch["images"].ndim == 4 and batch["valid"][:, 0].all()
+        d = (batch["coarse"] - batch["gt"])[batch["valid"]]
+        assert d.abs().max() <= 4.0
+        break
+    dm0 = TrackBagDataModule(real=real, homography=homography, weights={"real": 1.0, "homography": 0.0},
+                             bags_per_scene=2, val_bags_per_scene=1, max_tracks=8, max_views=3)
+    dm0.setup()
+    assert set(dm0.parts["train"]) == {"real"} and set(dm0.parts["val"]) == {"real", "homography"}
+    with pytest.raises(TrackDataError, match="data.weights.depth"):
+        TrackBagDataModule(real=real, weights={"depth": 1.0})
+    with pytest.raises(TrackDataError, match="does not exist"):
+        TrackBagDataModule(real={"train": [str(tmp_path / "nowhere")]}, bags_per_scene=1).setup()
+    assert torch.is_tensor(batch["gt"])

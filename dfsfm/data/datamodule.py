@@ -1,8 +1,18 @@
-"""LightningDataModule of track bags: real MegaDepth scene_info files or generated synthetic scenes.
+"""LightningDataModule of track bags from up to four sources, mixed with `weights`:
 
-`train` / `val` list scene sources: `{npz: path, root: folder}` entries, or a folder of scene_info
-files (`{scene_info_dir: ..., root: ...}`, minus `exclude`). `synthetic` generates scenes (cached
-by configuration) and uses their MegaDepth-style output: seeds for train and val are disjoint.
+- `train` / `val` (MegaDepth): `{npz: path, root: folder}` entries, or a folder of scene_info files
+  (`{scene_info_dir: ..., root: ...}`, minus `exclude`);
+- `synthetic`: generated scenes (cached by configuration) through their MegaDepth-style output;
+  seeds for train and val are disjoint;
+- `real`: calibrated real scene folders (`{train: [...], val: [...], ...}`; folders, or parents of
+  scene folders), ground-truth tracks from SIFT triangulated with the known poses
+  (`dfsfm.data.real_tracks`); validation scenes are left out of training;
+- `homography`: photos warped by random homographies (`dfsfm.data.homography`; `{photos: ...,
+  bags: N, val_bags: M}`; `photos: skimage` uses scikit-image's bundled photos).
+
+`weights` (`{megadepth: w, synthetic: w, real: w, homography: w}`) sets each source's share of the
+training bags drawn per epoch (sampling with replacement, in proportion to the weights); without it,
+all bags are drawn once per epoch.
 """
 
 from __future__ import annotations
@@ -10,6 +20,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import lightning as L
+import torch
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader
 
@@ -53,40 +64,115 @@ def synthetic_sources(root: str | Path, seeds: list[int], variants: list[str], *
     return infos
 
 
+def _plain(spec) -> dict:
+    return OmegaConf.to_container(spec, resolve=True) if isinstance(spec, DictConfig) else dict(spec)
+
+
+def scene_folders(entries, option: str) -> list[Path]:
+    """Scene folders of a list of folders, each a scene folder (with images/) or a parent of them."""
+    out = []
+    for f in entries or []:
+        f = Path(str(f)).expanduser()
+        if not f.is_dir():
+            raise TrackDataError(f"{option}: scene folder {f} does not exist")
+        out += [f] if (f / "images").is_dir() else sorted(d for d in f.iterdir() if (d / "poses").is_dir())
+    return out
+
+
+SOURCES = ("megadepth", "synthetic", "real", "homography")
+
+
 class TrackBagDataModule(L.LightningDataModule):
-    def __init__(self, train=None, val=None, synthetic=None, bags_per_scene: int = 100,
-                 val_bags_per_scene: int = 10, batch_size: int = 2, num_workers: int = 0, seed: int = 0,
-                 max_views: int = 6, max_edge: int = 840, max_tracks: int = 256, grid_step: int = 8,
-                 perturbation: float = 7.0, covisibility: str = "auto"):
+    def __init__(self, train=None, val=None, synthetic=None, real=None, homography=None, weights=None,
+                 bags_per_scene: int = 100, val_bags_per_scene: int = 10, batch_size: int = 2,
+                 num_workers: int = 0, seed: int = 0, max_views: int = 6, max_edge: int = 840,
+                 max_tracks: int = 256, grid_step: int = 8, perturbation: float = 7.0,
+                 covisibility: str = "auto"):
         super().__init__()
-        self.spec = {"train": train, "val": val, "synthetic": synthetic}
+        self.spec = {"train": train, "val": val, "synthetic": synthetic, "real": real, "homography": homography}
+        self.weights = None if weights is None else {k: float(v) for k, v in _plain(weights).items()}
+        for k, v in (self.weights or {}).items():
+            if k not in SOURCES or v < 0:
+                raise TrackDataError(f"data.weights.{k}={v}: sources are {', '.join(SOURCES)}, weights >= 0")
         self.opts = dict(max_views=max_views, max_edge=max_edge, max_tracks=max_tracks,
                          grid_step=grid_step, perturbation=perturbation, covisibility=covisibility)
         self.bags = {"train": bags_per_scene, "val": val_bags_per_scene}
         self.batch_size, self.num_workers, self.seed = batch_size, num_workers, seed
-        self.datasets: dict[str, TrackBagDataset] = {}
+        self.datasets: dict = {}
+        self.parts: dict[str, dict] = {}  # split -> source -> dataset
+
+    def _sources(self, split: str, offset: int) -> dict:
+        parts = {}
+        scenes = _scene_sources(self.spec[split])
+        if scenes:
+            parts["megadepth"] = TrackBagDataset(scenes, self.bags[split], seed=self.seed + offset, **self.opts)
+        syn = self.spec["synthetic"]
+        if syn:
+            syn_cfg = _plain(syn)
+            seeds = syn_cfg.pop(f"{split}_seeds")
+            syn_cfg.pop("train_seeds" if split == "val" else "val_seeds")
+            infos = synthetic_sources(syn_cfg.pop("root"), seeds, syn_cfg.pop("variants"), **syn_cfg)
+            parts["synthetic"] = TrackBagDataset(infos, self.bags[split], seed=self.seed + offset, **self.opts)
+        if self.spec["real"]:
+            parts["real"] = self._real(split, offset)
+        if self.spec["homography"]:
+            from .homography import HomographyBagDataset
+
+            h = _plain(self.spec["homography"])
+            bags = int(h.pop("bags" if split == "train" else "val_bags"))
+            h.pop("val_bags" if split == "train" else "bags", None)
+            parts["homography"] = HomographyBagDataset(h.pop("photos"), bags, seed=self.seed + 1000 * (offset + 1),
+                                                       max_views=self.opts["max_views"],
+                                                       max_tracks=self.opts["max_tracks"],
+                                                       grid_step=self.opts["grid_step"],
+                                                       perturbation=self.opts["perturbation"], **h)
+        return parts
+
+    def _real(self, split: str, offset: int):
+        from .real_tracks import RealTrackBagDataset, RealTracksError, build_real_tracks
+
+        r = _plain(self.spec["real"])
+        held_out = {f.resolve() for f in scene_folders(r.get("val"), "data.real.val")}
+        folders = scene_folders(r.get(split), f"data.real.{split}")
+        if split == "train":
+            folders = [f for f in folders if f.resolve() not in held_out]  # never train on a val scene
+        opts = {k: r[k] for k in ("max_edge", "min_views", "max_error", "max_tracks", "cache_dir") if k in r}
+        try:
+            tracks = [build_real_tracks(f, progress=False, **opts) for f in folders]
+        except RealTracksError as e:
+            raise TrackDataError(str(e)) from e
+        return RealTrackBagDataset([t for t in tracks if t.num_tracks], self.bags[split], seed=self.seed + offset,
+                                   max_views=self.opts["max_views"], max_tracks=self.opts["max_tracks"],
+                                   perturbation=self.opts["perturbation"])
 
     def setup(self, stage: str | None = None) -> None:
+        from torch.utils.data import ConcatDataset
+
         if self.datasets:
             return
-        syn = self.spec["synthetic"]
         for split, offset in (("train", 0), ("val", 1)):
-            scenes = _scene_sources(self.spec[split])
-            if syn:
-                syn_cfg = OmegaConf.to_container(syn, resolve=True) if isinstance(syn, DictConfig) else dict(syn)
-                seeds = syn_cfg.pop(f"{split}_seeds")
-                syn_cfg.pop("train_seeds" if split == "val" else "val_seeds")
-                scenes += synthetic_sources(syn_cfg.pop("root"), seeds, syn_cfg.pop("variants"), **syn_cfg)
-            if not scenes:
-                raise TrackDataError(f"data: no {split} scenes configured (data.{split} or data.synthetic)")
-            ds = TrackBagDataset(scenes, self.bags[split], seed=self.seed + offset, **self.opts)
-            if len(ds) == 0:
-                raise TrackDataError(f"data: no {split} bag passed the co-visibility range in "
-                                     f"{', '.join(s.name for s in scenes)}")
-            self.datasets[split] = ds
+            parts = {k: v for k, v in self._sources(split, offset).items() if len(v)}
+            if not parts:
+                raise TrackDataError(f"data: no {split} bags (configure data.{split}, data.synthetic, data.real "
+                                     "or data.homography; or no bag passed the co-visibility range)")
+            if split == "train" and self.weights is not None:
+                parts = {k: v for k, v in parts.items() if self.weights.get(k, 0) > 0}
+                if not parts:
+                    raise TrackDataError(f"data.weights={self.weights}: no configured source has a weight > 0")
+            self.parts[split] = parts
+            self.datasets[split] = ConcatDataset(list(parts.values()))
 
     def train_dataloader(self):
-        return DataLoader(self.datasets["train"], batch_size=self.batch_size, shuffle=True,
+        from torch.utils.data import WeightedRandomSampler
+
+        ds = self.datasets["train"]
+        sampler = None
+        if self.weights is not None:
+            item_weights = torch.cat([torch.full((len(v),), self.weights[k] / len(v))
+                                      for k, v in self.parts["train"].items()])
+            sampler = WeightedRandomSampler(item_weights, num_samples=len(ds), replacement=True,
+                                            generator=torch.Generator().manual_seed(self.seed))
+        return DataLoader(ds, batch_size=self.batch_size, shuffle=sampler is None, sampler=sampler,
                           num_workers=self.num_workers, collate_fn=collate_bags,
                           persistent_workers=self.num_workers > 0)
 

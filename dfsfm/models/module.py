@@ -59,6 +59,8 @@ class RefinerModule(L.LightningModule):
         self.scheduler_factory = scheduler
 
     def forward(self, batch: dict):
+        if "patches" in batch:  # feature patches of a frozen backbone, from a cache
+            return self.net.match(batch["patches"], batch["coarse"], batch["valid"])
         feats = self.net.features(batch["images"])
         return self.net(feats, batch["index"], batch["coarse"], batch["valid"])
 

@@ -22,6 +22,8 @@ def train(cfg: DictConfig) -> dict:
     module = instantiate(cfg.model)
     # the network's configuration travels in the checkpoint, so that it can be rebuilt from the file
     module.hparams["net_config"] = OmegaConf.to_container(cfg.model.net, resolve=True)
+    if hasattr(datamodule, "attach_network"):  # cached features are computed by the network's backbone
+        datamodule.attach_network(module.net)
     out = Path(str(cfg.output))
     callbacks = [instantiate(c) for c in cfg.callbacks.values()] if cfg.get("callbacks") else []
     logger = instantiate(cfg.logger) if cfg.get("logger") else False
