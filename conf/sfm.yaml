@@ -63,7 +63,7 @@ mapping:
 
 refine:                 # iterative refinement: multi-view track refinement + bundle/topology adjustment
   iterations: 2         # 0: the coarse model only
-  ckpt: null            # refiner checkpoint (train.py or exported); null: the shipped dfsfm/models/weights/refiner_synthetic.pt
+  ckpt: null            # refiner checkpoint (train.py or exported); null: the shipped dfsfm/models/weights/refiner_disk.pt
   device: auto          # auto (cuda when available) | cpu | cuda[:N]
   max_views: 16         # longer tracks are split into segments sharing the reference view
   reference: median     # reference view by scale depth/focal: median | smallest | largest | random

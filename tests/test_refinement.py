@@ -122,7 +122,11 @@ def refine_existing(scene, coarse, out, **overrides):
 def test_shipped_checkpoint_loads():
     assert DEFAULT_CHECKPOINT.is_file() and DEFAULT_CHECKPOINT.stat().st_size <= 20 * 2 ** 20
     net = load_refiner()
-    assert net.p == 15 and net.w == 7 and net.transformer is not None
+    # frozen DISK descriptors, a learned linear map and temperature, the local read-out, no search
+    assert net.p == 15 and net.w == 1 and net.transformer is None and net.readout_radius == 2
+    assert net.backbone.cacheable and 0 < float(net.log_temperature.exp()) < 0.1
+    old = load_refiner(DEFAULT_CHECKPOINT.parent / "refiner_synthetic.pt")  # the earlier one stays loadable
+    assert old.w == 7 and old.transformer is not None
 
 
 def test_refinement_lowers_reprojection_and_pose_error(scene, coarse, tmp_path):

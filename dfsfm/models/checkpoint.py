@@ -12,7 +12,7 @@ from pathlib import Path
 
 import torch
 
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "refiner_synthetic.pt"
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "refiner_disk.pt"
 
 
 class CheckpointError(ValueError):
