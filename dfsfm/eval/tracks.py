@@ -244,6 +244,11 @@ def evaluate_real_tracks(cfg: DictConfig, progress: bool = True) -> dict:
     from ..data.real_tracks import RealTracksError, build_real_tracks
 
     t, r = cfg.tracks, cfg.tracks.real
+    for row in r.rows:  # bad rows and a missing checkpoint fail before any track is built
+        if row not in ROWS:
+            raise TrackEvalError(f"tracks.real.rows: {row!r} is not one of {', '.join(ROWS)}")
+    if any(row.startswith("refiner") for row in r.rows):
+        load_refiner(t.ckpt)
     folders = real_scene_folders(cfg)
     if not folders:
         raise TrackEvalError("tracks: no real scene folder found (tracks.real.scenes, or dataset=scene_folder "
