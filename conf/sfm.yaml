@@ -79,7 +79,7 @@ refine:                 # iterative refinement: multi-view track refinement + bu
   ncc: {template: 15, radius: 7}   # refine.refiner=ncc: the reference's template x template grey patch over each query's +-radius px
   # ablations
   transformer: true     # false: correlate the backbone features directly
-  search: null          # reference-location search w (null: the checkpoint's, 7; 1: none)
+  search: null          # reference-location search w (null: the checkpoint's: 1, none, for the shipped one; 7: the paper's)
   topology: true        # false: no track completion / merging (outlier filtering stays)
   # refine an existing COLMAP model (e.g. from SIFT) of the images instead of building one
   input_model: null

@@ -3,6 +3,7 @@ full: []
 no_refiner: [refine.refiner=false]          # bundle / topology adjustment on the quantized keypoints only
 no_transformer: [refine.transformer=false]  # correlate the backbone features directly
 no_search: [refine.search=1]                # no reference-location search (w = 1)
+search7: [refine.search=7]                  # the paper's 7x7 reference-location search (the shipped refiner has none)
 no_topology: [refine.topology=false]        # no track completion or merging
 views2: [refine.max_views=2]
 views4: [refine.max_views=4]
