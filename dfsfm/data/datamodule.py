@@ -68,6 +68,17 @@ def _plain(spec) -> dict:
     return OmegaConf.to_container(spec, resolve=True) if isinstance(spec, DictConfig) else dict(spec)
 
 
+def homography_source(spec, split: str, seed: int, **opts):
+    """The `HomographyBagDataset` of a `data.homography` entry (`photos`, `bags` / `val_bags` and
+    the dataset's own options) for `split`; `opts` are the data module's shared options."""
+    from .homography import HomographyBagDataset
+
+    h = _plain(spec)
+    bags = int(h.pop("bags" if split == "train" else "val_bags"))
+    h.pop("val_bags" if split == "train" else "bags", None)
+    return HomographyBagDataset(h.pop("photos"), bags, seed=seed, **opts, **h)
+
+
 def scene_folders(entries, option: str) -> list[Path]:
     """Scene folders of a list of folders, each a scene folder (with images/) or a parent of them."""
     out = []
@@ -116,16 +127,10 @@ class TrackBagDataModule(L.LightningDataModule):
         if self.spec["real"]:
             parts["real"] = self._real(split, offset)
         if self.spec["homography"]:
-            from .homography import HomographyBagDataset
-
-            h = _plain(self.spec["homography"])
-            bags = int(h.pop("bags" if split == "train" else "val_bags"))
-            h.pop("val_bags" if split == "train" else "bags", None)
-            parts["homography"] = HomographyBagDataset(h.pop("photos"), bags, seed=self.seed + 1000 * (offset + 1),
-                                                       max_views=self.opts["max_views"],
-                                                       max_tracks=self.opts["max_tracks"],
-                                                       grid_step=self.opts["grid_step"],
-                                                       perturbation=self.opts["perturbation"], **h)
+            o = self.opts
+            parts["homography"] = homography_source(self.spec["homography"], split, self.seed + 1000 * (offset + 1),
+                                                    max_views=o["max_views"], max_tracks=o["max_tracks"],
+                                                    grid_step=o["grid_step"], perturbation=o["perturbation"])
         return parts
 
     def _real(self, split: str, offset: int):

@@ -43,12 +43,34 @@ def window_radius(patch: int, perturbation: float) -> int:
     return patch // 2 + int(math.ceil(perturbation)) + 1
 
 
-def _key(net, rt: RealTracks, radius: int) -> str:
-    h = hashlib.sha1()
-    frozen = getattr(net.backbone, "unet", net.backbone)  # what the cached features depend on
+def _require_cacheable(net) -> None:
+    if not getattr(net.backbone, "cacheable", False):
+        raise TrackDataError("cached features need a frozen backbone with per-patch fusion "
+                             "(model.net.backbone=disk train_backbone=false fusion=linear)")
+
+
+def _hash_backbone(h, net) -> None:
+    """Add the weights that the cached features depend on (the frozen U-Net) to hash `h`."""
+    frozen = getattr(net.backbone, "unet", net.backbone)
     for name, t in sorted(frozen.state_dict().items()):
         h.update(name.encode())
         h.update(t.detach().cpu().numpy().tobytes())
+
+
+def _cut_windows(feats: torch.Tensor, xy: np.ndarray, R: int) -> np.ndarray:
+    """float16 windows `(n, S, S, C)`, S = 2R + 1, of feature map `feats (C, H, W)` centred on the
+    rounded locations `xy (n, 2)`; zeros where a window reaches past the border."""
+    S = 2 * R + 1
+    padded = F.pad(feats, (R + S, R + S, R + S, R + S))
+    out = np.empty((len(xy), S, S, feats.shape[0]), np.float16)
+    for k, (x0, y0) in enumerate(np.round(xy).astype(np.int64) + S):  # cell (0, 0) at round(xy) - R
+        out[k] = padded[:, y0:y0 + S, x0:x0 + S].permute(1, 2, 0).numpy()
+    return out
+
+
+def _key(net, rt: RealTracks, radius: int) -> str:
+    h = hashlib.sha1()
+    _hash_backbone(h, net)
     for a in (rt.obs_image, rt.obs_xy, rt.sizes):
         h.update(np.ascontiguousarray(a).tobytes())
     h.update(f"{rt.scene}/{rt.max_edge}/{radius}".encode())
@@ -88,9 +110,7 @@ def build_feature_windows(net, rt: RealTracks, cache_dir: str | Path, perturbati
                           progress: bool = True) -> FeatureWindows:
     """The cached feature windows of every observation of `rt` for `net` (a `MultiViewRefiner` whose
     backbone is `cacheable`); computed once, then memory-mapped from `cache_dir`."""
-    if not getattr(net.backbone, "cacheable", False):
-        raise TrackDataError("cached features need a frozen backbone with per-patch fusion "
-                             "(model.net.backbone=disk train_backbone=false fusion=linear)")
+    _require_cacheable(net)
     R = window_radius(net.p, perturbation)
     S = 2 * R + 1
     key = _key(net, rt, R)
@@ -118,14 +138,10 @@ def build_feature_windows(net, rt: RealTracks, cache_dir: str | Path, perturbati
             image = torch.from_numpy(np.array(rt.load_image(i))).permute(2, 0, 1)[None].float() / 255
             with torch.inference_mode():
                 feats = net.features(image)[0]  # (C, H, W)
-            C = feats.shape[0]
             if out is None:
                 out = np.lib.format.open_memmap(tmp_win, mode="w+", dtype=np.float16,
-                                                shape=(rt.num_observations, S, S, C))
-            padded = F.pad(feats, (R + S, R + S, R + S, R + S))  # windows may reach past the border
-            for k in sel:
-                x0, y0 = origin[k] + R + S
-                out[k] = padded[:, y0:y0 + S, x0:x0 + S].permute(1, 2, 0).numpy().astype(np.float16)
+                                                shape=(rt.num_observations, S, S, feats.shape[0]))
+            out[sel] = _cut_windows(feats, rt.obs_xy[sel], R)
         if out is None:
             raise TrackDataError(f"{rt.scene}: no observations to cache")
         out.flush()
@@ -145,9 +161,7 @@ def build_homography_windows(net, ds, cache_dir: str | Path, perturbation: float
     """Cached feature windows of every bag of `ds` (a `dfsfm.data.homography.HomographyBagDataset`):
     each bag's tracks become tracks of a `TrackSet` (every valid view an observation), its views'
     features are computed once. Keyed by the bags' content (photos, seed, options) and the backbone."""
-    if not getattr(net.backbone, "cacheable", False):
-        raise TrackDataError("cached features need a frozen backbone with per-patch fusion "
-                             "(model.net.backbone=disk train_backbone=false fusion=linear)")
+    _require_cacheable(net)
     R = window_radius(net.p, perturbation)
     S = 2 * R + 1
     from .files import file_sha1
@@ -155,10 +169,7 @@ def build_homography_windows(net, ds, cache_dir: str | Path, perturbation: float
     content = [file_sha1(p) if Path(p).is_file() else p for p in ds.sources]  # files by content
     opts = (len(ds), ds.seed, ds.views, ds.size, ds.max_tracks, ds.grid_step, ds.margin, ds.strength, ds.photometric)
     h = hashlib.sha1(repr((content, opts, R)).encode())
-    frozen = getattr(net.backbone, "unet", net.backbone)
-    for name, t in sorted(frozen.state_dict().items()):
-        h.update(name.encode())
-        h.update(t.detach().cpu().numpy().tobytes())
+    _hash_backbone(h, net)
     base = Path(cache_dir) / f"homography-{h.hexdigest()[:16]}"
     paths = {k: Path(f"{base}.{k}.npy") for k in ("windows", "origin", "track_start", "obs_xy")}
     if all(p.is_file() for p in paths.values()):
@@ -175,17 +186,17 @@ def build_homography_windows(net, ds, cache_dir: str | Path, perturbation: float
         images = torch.from_numpy(bag.images).permute(0, 3, 1, 2).float() / 255
         with torch.inference_mode():
             feats = net.features(images)  # (V, C, H, W)
-        padded = F.pad(feats, (R + S, R + S, R + S, R + S))
-        for t in range(len(bag.gt)):
-            views = np.flatnonzero(bag.valid[t])
-            for v in views:
-                xy = bag.gt[t, v].astype(np.float64)
-                x0, y0 = np.round(xy).astype(np.int64) + S
-                wins.append(padded[v, :, y0:y0 + S, x0:x0 + S].permute(1, 2, 0).numpy().astype(np.float16))
-                xys.append(xy)
-            starts.append(starts[-1] + len(views))
-    obs_xy = np.array(xys, np.float64).reshape(-1, 2)
-    arrays = {"windows": np.stack(wins) if wins else np.zeros((0, S, S, 1), np.float16),
+        t_idx, v_idx = np.nonzero(bag.valid)  # observations in track order, views within a track
+        xy = bag.gt[t_idx, v_idx].astype(np.float64)
+        win = np.empty((len(xy), S, S, feats.shape[1]), np.float16)
+        for v in np.unique(v_idx):  # one padded feature map per view
+            sel = v_idx == v
+            win[sel] = _cut_windows(feats[v], xy[sel], R)
+        wins.append(win)
+        xys.append(xy)
+        starts.extend(starts[-1] + np.cumsum(bag.valid.sum(1)))
+    obs_xy = np.concatenate(xys) if xys else np.zeros((0, 2))
+    arrays = {"windows": np.concatenate(wins) if wins else np.zeros((0, S, S, 1), np.float16),
               "origin": np.round(obs_xy).astype(np.int64) - R,
               "track_start": np.array(starts, np.int64), "obs_xy": obs_xy}
     for k in ("origin", "track_start", "obs_xy", "windows"):  # windows last: it marks a complete cache
@@ -306,13 +317,10 @@ class CachedTrackDataModule(L.LightningDataModule):
                  max_views: int = 6, tracks_per_item: int = 64, perturbation: float = 4.0,
                  homography=None, weights=None):
         super().__init__()
-        from omegaconf import DictConfig, OmegaConf
+        from .datamodule import _plain
 
-        def plain(x):
-            return OmegaConf.to_container(x, resolve=True) if isinstance(x, DictConfig) else x
-
-        self.homography = plain(homography)
-        self.weights = {"real": 1.0, "homography": 1.0, **(plain(weights) or {})}
+        self.homography = homography
+        self.weights = {"real": 1.0, "homography": 1.0, **(_plain(weights) if weights is not None else {})}
         for k, v in self.weights.items():
             if k not in ("real", "homography") or float(v) < 0:
                 raise TrackDataError(f"data.weights.{k}={v}: sources are real, homography; weights >= 0")
@@ -329,12 +337,9 @@ class CachedTrackDataModule(L.LightningDataModule):
         self.net = net
 
     def _folders(self, split: str) -> list[Path]:
-        out = []
-        for f in self.spec[split]:
-            f = Path(str(f)).expanduser()
-            if not f.is_dir():
-                raise TrackDataError(f"data.{split}: scene folder {f} does not exist")
-            out += [f] if (f / "images").is_dir() else sorted(d for d in f.iterdir() if (d / "poses").is_dir())
+        from .datamodule import scene_folders
+
+        out = scene_folders(self.spec[split], f"data.{split}")
         if not out:
             raise TrackDataError(f"data.{split}: no scene folders configured")
         return out
@@ -368,13 +373,10 @@ class CachedTrackDataModule(L.LightningDataModule):
                                                       weights=weights, **self.opts)
 
     def _homography(self, split: str, offset: int) -> FeatureWindows:
-        from .homography import HomographyBagDataset
+        from .datamodule import homography_source
 
-        h = dict(self.homography)
-        bags = int(h.pop("bags" if split == "train" else "val_bags"))
-        h.pop("val_bags" if split == "train" else "bags", None)
-        ds = HomographyBagDataset(h.pop("photos"), bags, seed=self.seed + 1000 * (offset + 1),
-                                  max_views=self.opts["max_views"], perturbation=self.opts["perturbation"], **h)
+        ds = homography_source(self.homography, split, self.seed + 1000 * (offset + 1),
+                               max_views=self.opts["max_views"], perturbation=self.opts["perturbation"])
         return build_homography_windows(self.net, ds, self.cache_dir, self.opts["perturbation"])
 
     def _loader(self, split: str, shuffle: bool):

@@ -162,18 +162,6 @@ def load_working_image(path: str | Path, max_edge: int) -> tuple[np.ndarray, np.
     return resize_longest(load_image(path), int(max_edge))
 
 
-def scale_K(K: np.ndarray, scale_xy) -> np.ndarray:
-    """K of an image resized by per-axis factors: ``f * s``, ``(c + 0.5) * s - 0.5``."""
-    sx, sy = (float(v) for v in np.broadcast_to(np.asarray(scale_xy, np.float64), (2,)))
-    K = np.array(K, dtype=np.float64)
-    K[0, 0] *= sx
-    K[0, 1] *= sx
-    K[1, 1] *= sy
-    K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
-    K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
-    return K
-
-
 # ---- cache ----------------------------------------------------------------------------------------
 def scene_signature(root: Path, names: list[str]) -> str:
     """Cheap content hash of a scene folder: image names and byte sizes, the bytes of the
@@ -403,7 +391,7 @@ def _build(root, name, scene, max_edge, min_views, max_error, max_tracks, progre
             H, W = int(round(h / sxy[1])), int(round(w / sxy[0]))
             sizes[k] = (w, h)
             scale[k] = max(w, h) / max(W, H)
-            K[k] = scale_K(view.K, sxy)
+            K[k] = Camera.from_K(view.K, W, H).scale(float(sxy[0]), float(sxy[1])).K()
             png = f"{k:05d}.png"  # lossless, no EXIF: COLMAP sees exactly these pixels
             cv2.imwrite(str(image_dir / png), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
             stored.append(png)

@@ -99,7 +99,9 @@ def run_key(sfm_cfg: DictConfig, unit: EvalUnit) -> str:
     intr = None if unit.intrinsics is None else [np.round(unit.intrinsics[n], 9).tolist() for n in unit.names]
     refine = opts.get("refine", {})
     weights = None
-    if refine.get("iterations") and refine.get("refiner", True) in (True, "learned"):  # its weights, by content
+    from ..sfm.refinement import refiner_kind
+
+    if refine.get("iterations") and refiner_kind(refine.get("refiner", True)) == "learned":  # weights by content
         from ..models.checkpoint import DEFAULT_CHECKPOINT
 
         ckpt = Path(str(refine.get("ckpt") or DEFAULT_CHECKPOINT)).expanduser()

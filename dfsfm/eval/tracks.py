@@ -27,6 +27,8 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
+from ..sfm.refinement import FeatureMemo
+
 
 class TrackEvalError(ValueError):
     pass
@@ -110,13 +112,22 @@ def _refiner_for_row(row: str, ckpt, ncc_cfg: dict, search: int = 7):
         net.w = 1  # the reference stays at its location (the centre candidate)
     elif row == "refiner_no_transformer":
         net.w, net.transformer = 1, None
-    elif row == "refiner_search":
-        if search < 1 or search % 2 == 0 or search > net.p:
-            raise TrackEvalError(f"tracks.real.search={search} must be odd, >= 1 and <= the patch size {net.p}")
-        net.w = search
-    else:
-        raise TrackEvalError(f"tracks.real.rows: {row!r} is not one of {', '.join(ROWS)}")
+    else:  # refiner_search (rows are checked by check_choices)
+        from ..sfm.refinement import set_search
+
+        try:
+            set_search(net, search, "tracks.real.search")
+        except ValueError as e:
+            raise TrackEvalError(str(e)) from e
     return net
+
+
+def check_choices(rows, protocols) -> None:
+    """Every row and protocol of the real-track benchmark is a known one."""
+    for name, values, known in (("rows", rows, ROWS), ("protocols", protocols, PROTOCOLS)):
+        for v in values:
+            if v not in known:
+                raise TrackEvalError(f"tracks.real.{name}: {v!r} is not one of {', '.join(known)}")
 
 
 def track_segments(rt, max_views: int = 16):
@@ -125,8 +136,7 @@ def track_segments(rt, max_views: int = 16):
     from ..sfm.refinement import build_segments, select_references
 
     R, t = rt.poses[:, :3, :3], rt.poses[:, :3, 3]
-    point_of = np.repeat(np.arange(rt.num_tracks), np.diff(rt.track_start))
-    cam = np.einsum("nij,nj->ni", R[rt.obs_image], rt.points[point_of]) + t[rt.obs_image]
+    cam = np.einsum("nij,nj->ni", R[rt.obs_image], rt.points[rt.obs_track]) + t[rt.obs_image]
     scale = cam[:, 2] / rt.K[rt.obs_image, 0, 0]
     refs = select_references(scale, rt.track_start, "median")
     return refs, build_segments(rt.track_start, refs, max_views)
@@ -152,7 +162,7 @@ def triangulated_reprojection(rt, xy: np.ndarray) -> np.ndarray:
 
 
 def refine_real(net, rt, locations: np.ndarray, segments, progress: bool = False,
-                batch_tracks: int = 128, feature_memo=None) -> np.ndarray:
+                batch_tracks: int = 128, feature_memo: FeatureMemo | None = None) -> np.ndarray:
     """`net`'s refined locations of every observation of `rt` from `locations (M, 2)`; images that
     the ground-truth poses show rolled against the others are turned upright first, as SfM's
     orientation estimate does."""
@@ -185,9 +195,7 @@ def evaluate_real_scene(rt, rows, protocols, ckpt=None, perturbation: float = 4.
     error to its ground truth (`gt`)."""
     import time
 
-    for p in protocols:
-        if p not in PROTOCOLS:
-            raise TrackEvalError(f"tracks.real.protocols: {p!r} is not one of {', '.join(PROTOCOLS)}")
+    check_choices(rows, protocols)
     refs, segments = track_segments(rt, max_views)
     rng = np.random.default_rng(seed)
     noise = rng.uniform(-perturbation, perturbation, size=rt.obs_xy.shape)
@@ -195,8 +203,6 @@ def evaluate_real_scene(rt, rows, protocols, ckpt=None, perturbation: float = 4.
     is_query[refs] = False
     inputs = {"reference_fixed": rt.obs_xy + noise * is_query[:, None], "all_perturbed": rt.obs_xy + noise}
     out = {p: {} for p in protocols}
-    from ..sfm.refinement import FeatureMemo
-
     memos = {"ncc": FeatureMemo(), "learned": FeatureMemo(8 << 30)}  # shared by the rows of one backbone
     for row in rows:
         net = _refiner_for_row(row, ckpt, ncc_cfg or {}, search)
@@ -244,9 +250,7 @@ def evaluate_real_tracks(cfg: DictConfig, progress: bool = True) -> dict:
     from ..data.real_tracks import RealTracksError, build_real_tracks
 
     t, r = cfg.tracks, cfg.tracks.real
-    for row in r.rows:  # bad rows and a missing checkpoint fail before any track is built
-        if row not in ROWS:
-            raise TrackEvalError(f"tracks.real.rows: {row!r} is not one of {', '.join(ROWS)}")
+    check_choices(r.rows, r.protocols)  # bad choices and a missing checkpoint fail before any track is built
     if any(row.startswith("refiner") for row in r.rows):
         load_refiner(t.ckpt)
     folders = real_scene_folders(cfg)

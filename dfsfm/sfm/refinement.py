@@ -166,7 +166,7 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
                         locations: np.ndarray, segments: Segments, device="cpu", max_edge: int = 1024,
                         chunk_observations: int = 16384, batch_tracks: int = 512,
                         progress: bool = True, turns: dict[str, int] | None = None,
-                        feature_memo: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+                        feature_memo: FeatureMemo | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Refined locations `(N, 2)` and variances `(N,)` (px^2; 0 for references) of the observations
     `(image_id (N,), locations (N, 2))` in original-image pixels. Features are computed at most at
     `max_edge` pixels; images are processed per chunk of at most `chunk_observations` observations.
@@ -349,11 +349,17 @@ def load_configured_refiner(r):
     if not r.transformer:
         net.transformer = None  # correlate the backbone features directly
     if r.search is not None:
-        w = int(r.search)
-        if w < 1 or w % 2 == 0 or w > net.p:
-            raise ValueError(f"refine.search={r.search} must be odd, >= 1 and <= the patch size {net.p}")
-        net.w = w
+        set_search(net, r.search, "refine.search")
     return net
+
+
+def set_search(net, search, option: str) -> None:
+    """Set the learned refiner's reference-location search width w; `option` names the setting in
+    the error for a width that is even, < 1 or wider than the patch."""
+    w = int(search)
+    if w < 1 or w % 2 == 0 or w > net.p:
+        raise ValueError(f"{option}={search} must be odd, >= 1 and <= the patch size {net.p}")
+    net.w = w
 
 
 def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_dir, stages,
