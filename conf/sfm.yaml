@@ -3,6 +3,7 @@
 defaults:
   - matcher: xfeat_star
   - pairs: exhaustive
+  - override hydra/job_logging: console
   - _self_
 
 images: null            # a folder of images, or a scene folder (images/ inside)
@@ -97,6 +98,6 @@ demo:                   # the scene used when images=null
 hydra:
   run:
     dir: ${output}
-  output_subdir: .hydra
+  output_subdir: null   # the run's config is <output>/config.yaml, written under the folder's lock
   job:
     chdir: false

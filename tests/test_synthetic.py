@@ -7,6 +7,7 @@ import sys
 import numpy as np
 import pytest
 
+from dfsfm.data.files import load_npz_plain
 from dfsfm.data.ply import read_ply
 from dfsfm.data.scene import SceneFormatError, read_scene
 from dfsfm.data.synthetic import (SyntheticConfig, SyntheticError, bilinear, generate, parse_cli,
@@ -77,7 +78,7 @@ def test_megadepth_layout_reads_back(scenes):
     md = root / "megadepth"
     infos = list((md / "scene_info").glob("*.npz"))
     assert len(infos) == 1
-    info = np.load(infos[0], allow_pickle=True)
+    info = load_npz_plain(infos[0])
     assert len(info["image_paths"]) == len(scene.views)
     for k, view in enumerate(scene.views):
         assert (md / info["image_paths"][k]).is_file()

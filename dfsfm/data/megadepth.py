@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from ..geometry import Camera, Pose
+from .files import UnsafeFileError, load_npz_plain
 from .images import load_image
 from .synthetic import bilinear, depth_at, read_depth_h5
 
@@ -62,15 +63,17 @@ def read_scene_info(npz_path: str | Path, root: str | Path, pixel_offset: float 
     if not npz_path.is_file():
         raise TrackDataError(f"{npz_path}: no such scene_info file")
     try:
-        d = np.load(npz_path, allow_pickle=True)
+        d = load_npz_plain(npz_path)
         image_paths = [None if p is None else str(p) for p in d["image_paths"]]
         depth_paths = [None if p is None else str(p) for p in d["depth_paths"]]
         K = [None if k is None else np.asarray(k, np.float64) for k in d["intrinsics"]]
         poses = [None if T is None else np.asarray(T, np.float64) for T in d["poses"]]
         pairs = d["pair_infos"]
         point_sets = None
-        if "points3D_id_to_2D" in d.files:
+        if "points3D_id_to_2D" in d:
             point_sets = [frozenset(x.keys()) if isinstance(x, dict) else frozenset() for x in d["points3D_id_to_2D"]]
+    except UnsafeFileError as e:
+        raise TrackDataError(str(e)) from e
     except (KeyError, ValueError, OSError) as e:
         raise TrackDataError(f"{npz_path}: not a LoFTR-format scene_info ({e})") from e
     for k in K:

@@ -9,11 +9,13 @@ Poses are `cam_from_world` (`dfsfm.geometry.Pose`), as in COLMAP.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pycolmap
+from tqdm import tqdm
 
 from ..geometry import Camera, Pose
 
@@ -225,19 +227,56 @@ def write_database(db_path: str | Path, cameras: dict[int, tuple[Camera, bool]],
                     db.write_matches(i, j, np.ascontiguousarray(m, dtype=np.uint32).reshape(-1, 2))
 
 
-def verify_matches(db_path: str | Path, pairs: list[tuple[str, str]], ransac_max_error: float,
-                   min_num_inliers: int = 15, min_inlier_ratio: float = 0.0,
-                   work_dir: str | Path | None = None, seed: int = 0) -> None:
-    """Geometric verification (RANSAC on F / E / H) of the raw matches of `pairs` in the database."""
-    work_dir = Path(work_dir or Path(db_path).parent)
-    pairs_txt = work_dir / "pairs.txt"
-    pairs_txt.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+def two_view_options(ransac_max_error: float, min_num_inliers: int = 15, min_inlier_ratio: float = 0.0,
+                     seed: int = 0) -> pycolmap.TwoViewGeometryOptions:
     opts = pycolmap.TwoViewGeometryOptions()
     opts.ransac.max_error = float(ransac_max_error)
     opts.min_num_inliers = int(min_num_inliers)
     opts.min_inlier_ratio = float(min_inlier_ratio)
     opts.ransac.random_seed = int(seed)
-    pycolmap.verify_matches(str(db_path), str(pairs_txt), options=opts)
+    return opts
+
+
+def verify_matches(db_path: str | Path, pairs: list[tuple[str, str]], ransac_max_error: float,
+                   min_num_inliers: int = 15, min_inlier_ratio: float = 0.0, seed: int = 0,
+                   num_threads: int = 1, progress: bool = False) -> list[tuple[str, str, str]]:
+    """Geometric verification (RANSAC on F / E / H, COLMAP's two-view estimator) of the raw matches
+    of `pairs` in the database; writes each pair's two-view geometry as `pycolmap.verify_matches`
+    does (the same inliers), but from the names in memory: image names may hold spaces or any
+    character, which COLMAP's pairs text file cannot carry. Pairs are estimated on `num_threads`
+    threads (pycolmap releases the GIL; each pair's RANSAC is seeded, so the result does not depend
+    on the thread count). A pair whose estimate raises (odd data) stays unverified; returns those
+    as (name0, name1, error message).
+    """
+    opts = two_view_options(ransac_max_error, min_num_inliers, min_inlier_ratio, seed)
+    with pycolmap.Database.open(str(db_path)) as db:
+        images = {im.name: im for im in db.read_all_images()}
+        cameras = {im.image_id: db.read_camera(im.camera_id) for im in images.values()}
+        points = {im.image_id: np.asarray(db.read_keypoints(im.image_id), np.float64)[:, :2]
+                  for im in images.values()}
+        jobs = [(a, b, images[a].image_id, images[b].image_id) for a, b in pairs]
+        jobs = [(a, b, i, j, db.read_matches(i, j)) for a, b, i, j in jobs if db.exists_matches(i, j)]
+
+    def estimate(job):
+        a, b, i, j, matches = job
+        try:
+            return pycolmap.estimate_two_view_geometry(cameras[i], points[i], cameras[j], points[j], matches, opts)
+        except (RuntimeError, ValueError) as e:
+            return f"{type(e).__name__}: {str(e).strip().splitlines()[-1] if str(e).strip() else ''}"
+
+    failed = []
+    with ThreadPoolExecutor(max(1, int(num_threads))) as pool:
+        results = list(tqdm(pool.map(estimate, jobs), total=len(jobs), desc="verification", unit="pair",
+                            disable=not progress))
+    with pycolmap.Database.open(str(db_path)) as db, pycolmap.DatabaseTransaction(db):
+        for (a, b, i, j, _), geometry in zip(jobs, results):
+            if db.exists_two_view_geometry(i, j):
+                db.delete_two_view_geometry(i, j)
+            if isinstance(geometry, str):
+                failed.append((a, b, geometry))
+            else:
+                db.write_two_view_geometry(i, j, geometry)
+    return failed
 
 
 def prune_weak_pairs(db_path: str | Path, keep_top_k: int, min_inlier_ratio: float) -> list[tuple[str, str, int, float]]:
@@ -413,7 +452,7 @@ def sift_database(db_path: str | Path, image_dir: str | Path, names: list[str], 
     mode = pycolmap.CameraMode.SINGLE if single_camera else pycolmap.CameraMode.PER_IMAGE
     pycolmap.extract_features(str(db_path), str(image_dir), image_names=names, camera_mode=mode,
                               reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu)
-    verif = pycolmap.TwoViewGeometryOptions()
+    verif = pycolmap.TwoViewGeometryOptions()  # COLMAP's defaults but the threshold
     verif.ransac.max_error = float(ransac_max_error)
     verif.ransac.random_seed = 0
     match = pycolmap.FeatureMatchingOptions()

@@ -24,6 +24,10 @@ Inside a file:
   ``scores (M,)``, all ``float32``, the `Matches` convention (pixels of the original images, centre
   of the top-left pixel at ``(0, 0)``).
 
+  Each group's attribute ``sha1`` is the SHA-1 of the three datasets' little-endian float32 bytes;
+  `MatchCache.get` checks it (and shapes, finite values) and raises `CorruptEntryError` naming the
+  file and pair, so that a caller can recompute the pair (`discard`, then `put`).
+
 Reading order at open: the consolidated file, then shards by increasing ``n``; a later entry of a
 pair (either orientation) replaces an earlier one. A committed file that cannot be opened (damaged
 outside this code) is skipped with a warning and its pairs count as missing; a damaged shard is left
@@ -192,14 +196,39 @@ class MatchCache:
         elif canonical in self._index:
             entry = self._index[canonical]
             stored = entry.pair
-            with h5py.File(entry.path, "r") as f:
-                group = f[entry.group]
-                m = Matches(*(np.asarray(group[name][()], dtype=np.float32) for name in _DATASETS))
+            m = self._read_entry(entry)
         else:
             raise KeyError(f"pair {pair!r} is not in the match cache {self.folder} ({self.matcher_key})")
         if stored == pair:
             return m
         return Matches(m.kpts1, m.kpts0, m.scores)
+
+    def _read_entry(self, entry: _Entry) -> Matches:
+        """A committed pair, checked: shapes, finite values and the checksum written with it."""
+        def bad(why):
+            return CorruptEntryError(f"match cache {entry.path}: the stored matches of ({entry.pair[0]}, "
+                                     f"{entry.pair[1]}) are damaged ({why})")
+        try:
+            with h5py.File(entry.path, "r") as f:
+                group = f[entry.group]
+                m = Matches(*(np.asarray(group[name][()], dtype=np.float32) for name in _DATASETS))
+                stored = group.attrs.get("sha1")
+        except (OSError, KeyError, ValueError, TypeError) as e:
+            raise bad(e) from e
+        n = len(m.scores)
+        if m.kpts0.shape != (n, 2) or m.kpts1.shape != (n, 2) or m.scores.shape != (n,):
+            raise bad(f"shapes {m.kpts0.shape}, {m.kpts1.shape}, {m.scores.shape}")
+        if stored is not None and str(stored) != _checksum(m):
+            raise bad("checksum mismatch")
+        if not (np.isfinite(m.kpts0).all() and np.isfinite(m.kpts1).all() and np.isfinite(m.scores).all()):
+            raise bad("non-finite values")
+        return m
+
+    def discard(self, pair: Iterable[str]) -> None:
+        """Forget the pair (e.g. damaged data); the next `put` of it stores it anew."""
+        canonical = _canonical(pair)
+        self._index.pop(canonical, None)
+        self._buffer.pop(canonical, None)
 
     # ---- writing ---------------------------------------------------------------------------------
     def put(self, pair: Iterable[str], matches: Matches) -> None:
@@ -289,9 +318,21 @@ class MatchCache:
                 f"buffered={len(self._buffer)}, shards={len(self._shards)})")
 
 
+class CorruptEntryError(ValueError):
+    """A stored pair that fails its checks; the message names the cache file and the pair."""
+
+
+def _checksum(m: Matches) -> str:
+    h = hashlib.sha1()
+    for name in _DATASETS:
+        h.update(np.ascontiguousarray(getattr(m, name), dtype="<f4").tobytes())
+    return h.hexdigest()
+
+
 def _write_pair(f: h5py.File, group_name: str, pair: Pair, m: Matches) -> None:
     group = f.create_group(group_name)
     group.attrs["name0"], group.attrs["name1"] = pair
+    group.attrs["sha1"] = _checksum(m)
     for name in _DATASETS:
         group.create_dataset(name, data=np.asarray(getattr(m, name), dtype=np.float32))
 

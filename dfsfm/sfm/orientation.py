@@ -142,7 +142,12 @@ class _SparseXFeat:
         i0, i1 = self.net.match(d0, d1, min_cossim=0.82)
         if len(i0) < 8:
             return 0
-        _, mask = cv2.findFundamentalMat(p0[i0.numpy()], p1[i1.numpy()], cv2.USAC_MAGSAC, ransac_px, 0.999, 2000)
+        try:  # OpenCV asserts on some degenerate inputs (e.g. all matches on a line): no vote
+            _, mask = cv2.findFundamentalMat(p0[i0.numpy()], p1[i1.numpy()], cv2.USAC_MAGSAC, ransac_px,
+                                             0.999, 2000)
+        except cv2.error as e:
+            log.debug("orientation: fundamental matrix failed (%s)", str(e).strip().splitlines()[-1])
+            return 0
         return 0 if mask is None else int(mask.sum())
 
 

@@ -25,7 +25,7 @@ import shutil
 import tempfile
 import threading
 import time
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,7 +34,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from ..data.files import file_sha1
+from ..data.files import FolderLock, FolderLockedError, file_sha1
 from ..data.images import ImageReadError, focal_px_from_exif, list_images, load_image, read_exif_focal
 from ..data.scene import SceneFormatError, read_scene
 from ..geometry import Camera
@@ -56,6 +56,31 @@ def _rss_bytes() -> int:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
+def thread_count(num_threads) -> int:
+    """`num_threads` as COLMAP reads it: -1 (or anything below 1) is every core this process may use."""
+    n = int(num_threads)
+    if n >= 1:
+        return n
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+KILL_AT_ENV = "DFSFM_KILL_AT"
+
+
+def fault_point(point: str) -> None:
+    """Fault injection for the crash tests: with ``DFSFM_KILL_AT=<point>`` in the environment the
+    process kills itself with SIGKILL here, as a crash, an OOM kill or a power cut would stop it
+    (no cleanup, no flush). Points: a stage's name at its start (`StageLog.stage`, e.g. `mapping`,
+    `refine_iter1`) and `matched:<n>` once n pairs of the matching stage are on disk."""
+    if os.environ.get(KILL_AT_ENV) == point:
+        import signal
+
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
 @dataclass
 class StageLog:
     stages: dict = field(default_factory=dict)
@@ -63,6 +88,7 @@ class StageLog:
     @contextmanager
     def stage(self, name: str):
         """Time a stage and sample its peak resident memory."""
+        fault_point(name)
         peak = [_rss_bytes()]
         stop = threading.Event()
 
@@ -92,6 +118,8 @@ class ImageSet:
     paths: dict[str, Path]
     intrinsics: dict[str, np.ndarray] | None = None  # from a scene folder's intrins/
     poses: dict | None = None  # name -> cam_from_world Pose, from a scene folder's poses/
+    skipped: dict[str, str] = field(default_factory=dict)  # name -> why it was left out
+    digests: dict[str, str] = field(default_factory=dict)  # name -> SHA-1 of the file
     cache_size: int = 64  # decoded images kept in memory by `load`
     _cache: dict = field(default_factory=dict, repr=False)
 
@@ -133,23 +161,40 @@ def resolve_inputs(cfg: DictConfig, progress: bool = True) -> ImageSet:
     paths = list_images(image_dir)
     if not paths:
         raise SfMError(f"images={root}: no image files in {image_dir}")
-    names, sizes, ok_paths = [], {}, {}
+    names, sizes, ok_paths, skipped, digests, by_digest = [], {}, {}, {}, {}, {}
     for p in tqdm(paths, desc="read images", unit="img", disable=not progress or len(paths) < 50):
         try:
             img = load_image(p)
         except ImageReadError as e:
             log.warning("skipping %s", e)
+            skipped[p.name] = str(e)
             continue
+        digest = file_sha1(p)
+        if digest in by_digest:  # a copy adds nothing but a pair of zero baseline
+            skipped[p.name] = f"a byte-identical copy of {by_digest[digest]}"
+            log.warning("skipping %s: %s", p, skipped[p.name])
+            continue
+        by_digest[digest] = p.name
         names.append(p.name)
+        digests[p.name] = digest
         sizes[p.name] = (img.shape[1], img.shape[0])
         ok_paths[p.name] = p
+    large = [n for n in names if max(sizes[n]) > LARGE_IMAGE_PX]
+    if large:
+        w, h = max((sizes[n] for n in large), key=max)
+        log.info("%d image(s) are larger than %d px (largest %dx%d, %.0f MB decoded): they are kept at full "
+                 "size; matching sees them at matcher.resize_max, refinement at refine.max_edge",
+                 len(large), LARGE_IMAGE_PX, w, h, w * h * 3 / 2 ** 20)
     if len(names) < 2:
         raise SfMError(f"images={root}: {len(names)} readable image(s) in {image_dir}; SfM needs at least 2")
     if cfg.camera.known_intrinsics and intrinsics is None:
         raise SfMError(f"camera.known_intrinsics=true but {root} has no intrins/ folder with a K per image")
     if cfg.mapping.mapper == "known_poses" and poses is None:
         raise SfMError(f"mapping.mapper=known_poses but {root} is not a scene folder with a poses/ file per image")
-    return ImageSet(image_dir, names, sizes, ok_paths, intrinsics, poses)
+    return ImageSet(image_dir, names, sizes, ok_paths, intrinsics, poses, skipped, digests)
+
+
+LARGE_IMAGE_PX = 4000  # longest side above which a run says how it handles the image
 
 
 def make_demo_scene(cfg: DictConfig, progress: bool = True) -> Path:
@@ -326,7 +371,7 @@ def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]],
     Returns ({pair: Matches}, {pair: Matches of the reverse matching, image 1 -> image 0} (empty
     unless `both_ways`), matcher name).
     """
-    from .match_cache import MatchCache
+    from .match_cache import CorruptEntryError, MatchCache
     from .matchers import Matches
     from .orientation import rotate_image, unrotate_points
 
@@ -337,7 +382,8 @@ def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]],
 
     # Cache entries are keyed by image content too: a rerun on edited or different images with the
     # same names never reuses stale matches. A reverse matching is stored under its own key.
-    digest = {n: file_sha1(images.paths[n])[:16] for n in {x for p in pairs for x in p}}
+    digest = {n: images.digests.get(n) or file_sha1(images.paths[n]) for n in {x for p in pairs for x in p}}
+    digest = {n: d[:16] for n, d in digest.items()}
 
     def turn(name):  # quarter turns that bring `name` upright
         return orientation.rotations.get(name, 0) % 4 if orientation is not None else 0
@@ -360,21 +406,69 @@ def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]],
                                     for f, s in names])
         return [Matches(back(m.kpts0, f), back(m.kpts1, s), m.scores) for m, (f, s) in zip(outs, names)]
 
+    failed: dict = {}  # job -> error of a pair the matcher could not match
+
+    def run_guarded(chunk):
+        """`run`, but a batch that raises is matched pair by pair, and a pair that raises is left
+        out (with a warning), not cached: a rerun tries it again."""
+        try:
+            return run(chunk)
+        except MemoryError:
+            raise
+        except Exception as e:  # noqa: BLE001 - a matcher on odd data; reported per pair below
+            if len(chunk) > 1:
+                return [m for job in chunk for m in run_guarded([job])]
+            (a, b), _ = chunk[0]
+            failed[chunk[0]] = f"{type(e).__name__}: {e}"
+            log.warning("matching (%s, %s) failed, the pair is left out: %s", a, b, failed[chunk[0]])
+            log.debug("matcher traceback", exc_info=True)
+            return [None]
+
+    def match_into(cache, todo, desc):
+        batch = max(1, int(getattr(matcher, "batch_size", 1) or 1))
+        with tqdm(total=len(todo), desc=desc, unit="pair", disable=not progress) as bar:
+            for k in range(0, len(todo), batch):
+                chunk = todo[k:k + batch]
+                for job, m in zip(chunk, run_guarded(chunk)):
+                    if m is not None:
+                        cache.put(key(job), m)
+                cache.flush()  # every finished pair is on disk: a killed run loses only the batch at hand
+                bar.update(len(chunk))
+                fault_point(f"matched:{k + len(chunk)}")
+
+    def read(cache, job):
+        if job in failed:
+            return Matches(np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32), np.zeros(0, np.float32))
+        return cache.get(key(job))
+
     jobs = [(p, False) for p in pairs] + ([(p, True) for p in pairs] if both_ways else [])
-    with MatchCache(cache_dir, matcher.config_key()) as cache:
+    try:  # a cache shared by several output folders takes one run at a time
+        cache_lock = FolderLock(cache_dir, "match cache").acquire() if cache_dir != out / "cache" else None
+    except FolderLockedError as e:
+        raise SfMError(str(e)) from e
+    with cache_lock or nullcontext(), MatchCache(cache_dir, matcher.config_key()) as cache:
         todo = [j for j in jobs if key(j) not in cache]
         if len(todo) < len(jobs):
             log.info("match cache: %d of %d pairs already matched", len(jobs) - len(todo), len(jobs))
-        batch = max(1, int(getattr(matcher, "batch_size", 1) or 1))
-        with tqdm(total=len(todo), desc=f"matching ({matcher.name})", unit="pair",
-                  disable=not progress) as bar:
-            for k in range(0, len(todo), batch):
-                chunk = todo[k:k + batch]
-                for job, m in zip(chunk, run(chunk)):
-                    cache.put(key(job), m)
-                bar.update(len(chunk))
-        forward = {p: cache.get(key((p, False))) for p in pairs}
-        backward = {p: cache.get(key((p, True))) for p in pairs} if both_ways else {}
+        match_into(cache, todo, f"matching ({matcher.name})")
+        found = {}
+        damaged = []
+        for job in jobs:
+            try:
+                found[job] = read(cache, job)
+            except CorruptEntryError as e:
+                log.warning("%s; matching the pair again", e)
+                cache.discard(key(job))
+                damaged.append(job)
+        if damaged:
+            match_into(cache, damaged, f"rematching ({matcher.name})")
+            found.update({job: read(cache, job) for job in damaged})
+        if failed and len(failed) == len(jobs):
+            first = next(iter(failed.values()))
+            raise SfMError(f"matcher={matcher.name} failed on every pair (first error: {first}); run with "
+                           "verbose=true for the traceback")
+        forward = {p: found[(p, False)] for p in pairs}
+        backward = {p: found[(p, True)] for p in pairs} if both_ways else {}
     return forward, backward, matcher
 
 
@@ -457,9 +551,12 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
                 {image_ids[n]: keypoints.get(n, np.zeros((0, 2))) for n in images.names},
                 {(image_ids[a], image_ids[b]): m for (a, b), m in index_matches.items()})
         with stages.stage("verification"):
-            colmap.verify_matches(db_path, pairs, ransac_px,
-                                  cfg.verification.min_num_inliers, cfg.verification.min_inlier_ratio,
-                                  work_dir=out, seed=cfg.seed)
+            failed = colmap.verify_matches(db_path, pairs, ransac_px, cfg.verification.min_num_inliers,
+                                           cfg.verification.min_inlier_ratio, seed=cfg.seed,
+                                           num_threads=thread_count(cfg.num_threads), progress=progress)
+            for a, b, why in failed:
+                log.warning("verification of (%s, %s) failed, the pair is left out: %s", a, b, why)
+            summary["verification_failed"] = [[a, b, why] for a, b, why in failed]
         if cfg.verification.weak_pair_min_inlier_ratio > 0:
             weak = colmap.prune_weak_pairs(db_path, cfg.verification.keep_top_k,
                                            cfg.verification.weak_pair_min_inlier_ratio)
@@ -477,6 +574,7 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
     summary["thresholds_px"] = {"quantization_r": cell, "verification": ransac_px,
                                 "mapping": None if cfg.mapping.mapper == "global" else mapping_px}  # GLOMAP: its own
 
+    rejected: list[str] = []  # degenerate models, described
     with stages.stage("mapping"):
         models_dir = Path(tempfile.mkdtemp(prefix=".models-", dir=out))
         try:
@@ -494,17 +592,27 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
                         seed=int(cfg.seed) + attempts - 1, min_model_size=cfg.mapping.min_model_size,
                         init_min_tri_angle=cfg.mapping.init_min_tri_angle,
                         refine_distortion=distortion["mapping"]["refined"])
-                    found = colmap.map_incremental(db_path, images.image_dir, models_dir / str(attempts), opts,
-                                                   len(images.names), progress)
+                    try:
+                        found = colmap.map_incremental(db_path, images.image_dir, models_dir / str(attempts),
+                                                       opts, len(images.names), progress)
+                    except RuntimeError as e:  # pycolmap on odd data: this attempt built nothing
+                        log.warning("mapping attempt %d failed: %s", attempts, str(e).strip().splitlines()[-1])
+                        found = {}
+                    found = _without_degenerate(found, rejected)
                     if found and (not models or rank(found) < rank(models)):
                         models = found
                     if models and max(m.num_reg_images() for m in models.values()) == len(images.names):
                         break
                 summary["mapping_attempts"] = attempts
             elif cfg.mapping.mapper == "global":
-                models = colmap.map_global(db_path, images.image_dir, models_dir, cfg.num_threads,
-                                           cfg.seed, cfg.mapping.min_num_matches,
-                                           refine_distortion=distortion["mapping"]["refined"])
+                try:
+                    models = colmap.map_global(db_path, images.image_dir, models_dir, cfg.num_threads,
+                                               cfg.seed, cfg.mapping.min_num_matches,
+                                               refine_distortion=distortion["mapping"]["refined"])
+                except RuntimeError as e:
+                    log.warning("global mapping failed: %s", str(e).strip().splitlines()[-1])
+                    models = {}
+                models = _without_degenerate(models, rejected)
             else:  # known_poses: triangulate the verified matches with the scene's poses held fixed
                 rec = colmap.reconstruction_from_poses(
                     {cid: cam for cid, (cam, _) in cameras.items()},
@@ -514,10 +622,14 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
                 models = {0: rec} if rec.num_points3D() else {}
         finally:
             shutil.rmtree(models_dir, ignore_errors=True)
+    if rejected:
+        summary["rejected_models"] = rejected
     if not models:
         best = verified[0] if verified else None
         why = (f"the best pair ({best[0]}, {best[1]}) had {best[2]} verified matches"
                if best else "no image pair survived geometric verification")
+        if rejected:
+            why += f"; rejected as degenerate: {'; '.join(rejected[:3])}"
         _atomic_write_json(out / "summary.json", {**summary, "stages": stages.stages, "error": why})
         raise SfMError(f"no model could be built from {len(images.names)} images: {why} "
                        f"(mapping.min_num_matches={cfg.mapping.min_num_matches}, "
@@ -536,8 +648,6 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
     triangulates with a scene folder's poses and intrinsics held fixed and refines with them fixed.
     """
     from . import colmap
-    from .refinement import RefinementError, RefineSettings, load_configured_refiner, run_refinement
-    from .report import gt_comparison
 
     validate_config(cfg)
     known_poses = cfg.mapping.mapper == "known_poses"
@@ -545,7 +655,66 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
         cfg = OmegaConf.merge(cfg, {"camera": {"known_intrinsics": True}})  # known poses come with K
     colmap.set_log_level(bool(cfg.verbose))
     out = Path(str(cfg.output)).expanduser()
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise SfMError(f"output={out}: cannot create the folder ({e.strerror})") from e
+    try:
+        lock = FolderLock(out, "output").acquire()
+    except FolderLockedError as e:
+        raise SfMError(str(e)) from e
+    try:
+        keep = [Path(str(v)).expanduser() for v in (cfg.refine.input_model, cfg.refine.database) if v is not None]
+        previous = set_aside_previous(out, keep)
+        tmp = out / "config.yaml.tmp"
+        tmp.write_text(OmegaConf.to_yaml(cfg, resolve=False))
+        os.replace(tmp, out / "config.yaml")
+        handler = logging.FileHandler(out / "sfm.log", mode="w", encoding="utf-8")
+        handler.setFormatter(logging.Formatter("[%(asctime)s][%(name)s][%(levelname)s] - %(message)s"))
+        logging.getLogger().addHandler(handler)
+        try:
+            if lock.stale_owner:
+                log.warning("output %s: the run of process %s (started %s) did not finish; starting over "
+                            "(finished matches are reused)", out, lock.stale_owner.get("pid"),
+                            lock.stale_owner.get("started"))
+            if previous is not None:
+                log.info("output %s: the previous run's results were moved to %s", out, previous)
+            return _run_sfm(cfg, out, known_poses, progress)
+        finally:
+            logging.getLogger().removeHandler(handler)
+            handler.close()
+    finally:
+        lock.release()
+
+
+RESULTS = ("summary.json", "config.yaml", "sfm.log", "database.db", "coarse", "coarse_models", "coarse.ply",
+           "refined", "refined.ply")
+
+
+def set_aside_previous(out: Path, keep=()) -> Path | None:
+    """Move an earlier run's results in `out` to `out/previous/` (replacing an older one), so that
+    a run that fails never leaves them looking like its own; the match cache stays. Paths in `keep`
+    (e.g. a `refine.input_model` inside `out`) and what holds them stay where they are."""
+    keep = [k.resolve() for k in keep]
+    stale = [p for p in [*(out / n for n in RESULTS), *sorted(out.glob("refined_iter*"))] if p.exists()
+             and not any(k == p.resolve() or p.resolve() in k.parents for k in keep)]
+    if not stale:
+        return None
+    previous, tmp = out / "previous", out / ".previous.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    for p in stale:
+        os.replace(p, tmp / p.name)
+    shutil.rmtree(previous, ignore_errors=True)
+    os.replace(tmp, previous)
+    return previous
+
+
+def _run_sfm(cfg: DictConfig, out: Path, known_poses: bool, progress: bool) -> dict:
+    from . import colmap
+    from .refinement import RefinementError, RefineSettings, load_configured_refiner, run_refinement
+    from .report import gt_comparison
+
     stages = StageLog()
     summary: dict = {"output": str(out)}
     settings = RefineSettings.from_config(cfg.refine)
@@ -558,7 +727,8 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
 
     with stages.stage("inputs"):
         images = resolve_inputs(cfg, progress)
-    summary["images"] = {"total": len(images.names), "folder": str(images.image_dir)}
+    summary["images"] = {"total": len(images.names), "folder": str(images.image_dir),
+                         "skipped": [{"name": n, "reason": why} for n, why in images.skipped.items()]}
     log.info("%d images in %s", len(images.names), images.image_dir)
     scene_root = images.image_dir.parent if images.image_dir.name == "images" else None
     if cfg.refine.input_model is not None:
@@ -584,9 +754,6 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
     distortion = summary["cameras"].setdefault("distortion", {"mode": distortion_mode(cfg)})
     distortion["refinement"] = distortion_choice(cfg, colmap.model_observations(coarse))
     final = coarse
-    for old in [*out.glob("refined_iter*"), out / "refined"]:  # no stale models from an earlier run
-        shutil.rmtree(old, ignore_errors=True)
-    (out / "refined.ply").unlink(missing_ok=True)
     if settings.iterations:
         rec = colmap.read_reconstruction(out / "coarse")
         try:
@@ -595,9 +762,18 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
                                      refine_distortion=distortion["refinement"]["refined"],
                                      seed=int(cfg.seed), num_threads=int(cfg.num_threads), progress=progress,
                                      turns=turns)
-        except RefinementError as e:
-            _atomic_write_json(out / "summary.json", {**summary, "error": str(e)})
-            raise SfMError(f"{e} (refine.max_error={settings.max_error}, refine.ckpt={cfg.refine.ckpt})") from e
+        except (RefinementError, RuntimeError, ValueError, MemoryError) as e:
+            stats = summary["coarse"]
+            what = str(e) if isinstance(e, RefinementError) else f"{type(e).__name__}: {e}"
+            why = (f"refinement failed: {what} (refine.max_error={settings.max_error}, "
+                   f"refine.ckpt={cfg.refine.ckpt})")
+            log.debug("refinement traceback", exc_info=True)
+            registered = {coarse.images[i].name for i in coarse.reg_image_ids()}
+            _atomic_write_json(out / "summary.json", {
+                **summary, "error": why, "final_model": "coarse",
+                "unregistered": [n for n in images.names if n not in registered]})
+            raise SfMError(f"{why}; the coarse model ({stats['registered_images']} images, {stats['points']} "
+                           f"points) is in {out / 'coarse'}") from e
         for h in history:
             if scene_root is not None:
                 h["ground_truth"] = gt_comparison(out / f"refined_iter{h['iteration']}", scene_root)
@@ -644,12 +820,34 @@ def read_input_model(cfg: DictConfig, images: ImageSet):
     return rec
 
 
+MIN_OBSERVATIONS_PER_IMAGE = 10
+
+
+def degenerate(rec) -> bool:
+    """A model whose images share fewer than `MIN_OBSERVATIONS_PER_IMAGE` observations each (e.g. 4
+    images "registered" on 4 points, 8 observations, focal 88 % off) is not a registration: a
+    handful of points cannot fix a camera's six pose and one focal parameter."""
+    return rec.compute_num_observations() < MIN_OBSERVATIONS_PER_IMAGE * rec.num_reg_images()
+
+
+def _without_degenerate(models: dict, rejected: list[str]) -> dict:
+    """`models` without the degenerate ones, each described in `rejected` and in the log."""
+    kept = {}
+    for k, rec in models.items():
+        if degenerate(rec):
+            what = (f"{rec.num_reg_images()} images on {rec.num_points3D()} points "
+                    f"({rec.compute_num_observations()} observations)")
+            log.warning("mapping: a model of %s is degenerate (fewer than %d observations per image) and is "
+                        "rejected", what, MIN_OBSERVATIONS_PER_IMAGE)
+            rejected.append(what)
+        else:
+            kept[k] = rec
+    return kept
+
+
 def _model_rank(rec):
-    """Largest first: most registered images, then most points — but a model whose images share
-    fewer than 10 observations each (e.g. 7 images on 1 point) is degenerate and ranks last."""
-    n = rec.num_reg_images()
-    degenerate = rec.compute_num_observations() < 10 * n
-    return (degenerate, -n, -rec.num_points3D())
+    """Largest first: most registered images, then most points."""
+    return (-rec.num_reg_images(), -rec.num_points3D())
 
 
 def focal_warnings(rec, plausible_ratio) -> list[str]:
