@@ -10,7 +10,9 @@ from PIL import Image
 
 from dfsfm.sfm.colmap import camera_to_colmap, outer_fraction
 from dfsfm.geometry import Camera
-from dfsfm.sfm.pipeline import ImageSet, SfMError, build_cameras, distortion_choice, distortion_mode, focal_warnings
+from dfsfm.sfm.cameras import build_cameras, distortion_choice, distortion_mode, focal_warnings
+from dfsfm.sfm.inputs import ImageSet
+from dfsfm.sfm.pipeline import SfMError, validate_config
 
 
 def write(path: Path, size, focal_35mm=None, model=None):
@@ -64,8 +66,10 @@ def test_camera_mode_auto(tmp_path):
     # single with mixed sizes: one camera per size
     cameras, _, info = build_cameras(cfg(**{"camera.mode": "single"}), mixed)
     assert info["mode"] == "single" and len(cameras) == 2
-    with pytest.raises(SfMError, match="camera.mode='shared'"):
+    with pytest.raises(ValueError, match="camera.mode='shared' must be one of auto, single, per_image"):
         build_cameras(cfg(**{"camera.mode": "shared"}), mixed)
+    with pytest.raises(SfMError, match="camera.mode='shared'"):  # checked before a run starts
+        validate_config(cfg(**{"camera.mode": "shared"}))
 
 
 def test_focal_guard_flags_collapsed_and_runaway_focals():

@@ -18,7 +18,9 @@ import helpers
 from dfsfm.data.files import FolderLock
 from dfsfm.data.synthetic import SyntheticConfig, generate
 from dfsfm.sfm import colmap
-from dfsfm.sfm.pipeline import KILL_AT_ENV, SfMError, resolve_inputs, run_sfm
+from dfsfm.sfm.inputs import resolve_inputs
+from dfsfm.sfm.pipeline import SfMError, run_sfm
+from dfsfm.sfm.stages import KILL_AT_ENV
 
 ROOT = Path(__file__).resolve().parents[1]
 # the refinement of the crash tests: two NCC iterations (the learned refiner's run is tested in
@@ -125,7 +127,7 @@ def test_a_failed_refinement_keeps_the_coarse_model_and_says_where(scene, refere
     shutil.copytree(reference[1] / "cache", out / "cache")
     with pytest.raises(SfMError) as err:
         run_sfm(config(scene, out, **{"refine.max_error": 1e-4}), progress=False)
-    assert f"the coarse model (5 images" in str(err.value) and str(out / "coarse") in str(err.value)
+    assert "the coarse model (5 images" in str(err.value) and str(out / "coarse") in str(err.value)
     assert_same_model(out / "coarse", reference[1] / "coarse")
 
 
@@ -149,12 +151,17 @@ def test_a_second_run_on_a_busy_output_folder_is_refused(scene, reference, tmp_p
     assert after == before  # nothing touched
 
 
-def test_a_shared_match_cache_is_locked_too(scene, tmp_path):
+def test_a_shared_match_cache_is_locked_too(scene, reference, tmp_path, caplog):
     cache = tmp_path / "shared_cache"
+    shutil.copytree(reference[1] / "cache", cache)
+    coarse = {"refine.iterations": 0}
     with FolderLock(cache):
         with pytest.raises(SfMError, match="match cache .* is in use by process"):
-            run_sfm(config(scene, tmp_path / "o", match_cache=str(cache), **{"refine.iterations": 0}),
-                    progress=False)
+            run_sfm(config(scene, tmp_path / "o", match_cache=str(cache), **coarse), progress=False)
+    with caplog.at_level(logging.INFO, logger="dfsfm"):  # one run after the other: each takes and frees it
+        for out in ("a", "b"):
+            run_sfm(config(scene, tmp_path / out, match_cache=str(cache), **coarse), progress=False)
+    assert caplog.text.count("10 of 10 pairs already matched") == 2
 
 
 # ---- inputs that used to be dropped or crash ---------------------------------------------------------

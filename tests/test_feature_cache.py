@@ -10,7 +10,7 @@ import torch
 from dfsfm.data.feature_cache import (CachedTrackDataset, build_feature_windows, collate_patches,
                                       window_radius)
 from dfsfm.data.megadepth import TrackDataError
-from dfsfm.data.real_tracks import build_real_tracks
+from dfsfm.sfm.real_tracks import build_real_tracks
 from dfsfm.data.synthetic import SyntheticConfig, generate
 from dfsfm.models.refiner import build_refiner, extract_patches, refinement_loss
 from dfsfm.models.train import train

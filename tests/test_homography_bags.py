@@ -11,7 +11,7 @@ import torch
 from dfsfm.data.homography import SKIMAGE_PHOTOS, HomographyBagDataset, load_photo, resolve_photos
 from dfsfm.data.megadepth import TrackDataError
 from dfsfm.data.synthetic import bilinear
-from dfsfm.models.module import collate_bags
+from dfsfm.data.megadepth import collate_bags
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from dfsfm.eval.poses import pairwise_pose_errors, pose_auc, registration_rate
+from dfsfm.geometry.pose_errors import pairwise_pose_errors, pose_auc, registration_rate
 from dfsfm.eval.triangulation import accuracy_completeness, cloud_extent, umeyama
 from dfsfm.geometry import look_at, similarity_transform_pose
 

@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 
 from dfsfm.data import real_tracks as rt
-from dfsfm.data.real_tracks import RealTrackBagDataset, RealTracksError, build_real_tracks, cache_path
+from dfsfm.data.real_tracks import RealTrackBagDataset, RealTracksError, cache_path
+from dfsfm.sfm import real_tracks as real_tracks_builder
+from dfsfm.sfm.real_tracks import build_real_tracks
 from dfsfm.data.scene import read_scene
 from dfsfm.data.synthetic import SyntheticConfig, depth_at, generate, read_depth_h5
 
@@ -114,7 +116,7 @@ def test_cache_reuse_and_corruption(scene_dir, tmp_path, monkeypatch):
         raise AssertionError("SIFT extraction ran although the cache holds the result")
 
     with monkeypatch.context() as m:
-        m.setattr(rt, "_sift_database", boom)
+        m.setattr(real_tracks_builder, "_sift_database", boom)
         b = build_real_tracks(scene_dir, cache_dir=cache, progress=False)
         for k in rt._ARRAYS:
             np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
@@ -132,12 +134,12 @@ def test_cache_reuse_and_corruption(scene_dir, tmp_path, monkeypatch):
 def test_cache_key_follows_content(scene_dir, tmp_path):
     copy = tmp_path / "s"
     shutil.copytree(scene_dir, copy)
-    key = rt._cache_key("s", rt.scene_signature(copy, read_scene(copy).names), 1024, 3, 0.7, None)
+    key = rt.cache_key("s", rt.scene_signature(copy, read_scene(copy).names), 1024, 3, 0.7, None)
     pose = copy / "poses" / "001.txt"
     m = np.loadtxt(pose)
     m[0, 3] += 0.01
     np.savetxt(pose, m)
-    key2 = rt._cache_key("s", rt.scene_signature(copy, read_scene(copy).names), 1024, 3, 0.7, None)
+    key2 = rt.cache_key("s", rt.scene_signature(copy, read_scene(copy).names), 1024, 3, 0.7, None)
     assert cache_path(tmp_path, "s", key) != cache_path(tmp_path, "s", key2)
 
 
@@ -155,7 +157,7 @@ def test_missing_poses_is_a_clear_error(scene_dir, tmp_path):
 def test_bag_dataset(tracks):
     import torch
 
-    from dfsfm.models.module import collate_bags
+    from dfsfm.data.megadepth import collate_bags
 
     ds = RealTrackBagDataset([tracks], bags_per_scene=6, seed=3, max_views=4, max_tracks=20,
                              perturbation=4.0, min_shared=8)

@@ -7,8 +7,9 @@ import pytest
 from dfsfm.data.ply import read_ply, write_ply
 from dfsfm.data.scene import SceneFormatError, read_scene, write_scene_gt
 from dfsfm.geometry import Camera, Pose, look_at
-from dfsfm.sfm.colmap import (ImageRecord, Model, Point3D, camera_from_colmap, camera_to_colmap,
-                              from_colmap_xy, read_model, to_colmap_xy, write_model)
+from dfsfm.data.colmap_model import (ColmapModelError, ImageRecord, Model, Point3D, from_colmap_xy, read_model,
+                                     to_colmap_xy, write_model)
+from dfsfm.sfm.colmap import camera_from_colmap, camera_to_colmap, model_to_reconstruction, reconstruction_to_model
 
 
 def _scene(tmp_path, names=("a.png", "b.png", "c10.png", "c2.png")):
@@ -109,6 +110,60 @@ def test_model_roundtrip_and_reprojection(tmp_path):
     np.testing.assert_allclose(back.points3D[7].xyz, X[6])
     with pytest.raises(FileNotFoundError, match="no COLMAP model"):
         read_model(tmp_path / "nothing")
+
+
+def _assert_same_model(a: Model, b: Model):
+    assert a.cameras.keys() == b.cameras.keys() and a.images.keys() == b.images.keys()
+    for c in a.cameras:
+        assert a.cameras[c].model == b.cameras[c].model
+        np.testing.assert_allclose(a.cameras[c].params, b.cameras[c].params, atol=1e-12)
+    for i, im in a.images.items():
+        other = b.images[i]
+        assert (im.name, im.camera_id) == (other.name, other.camera_id)
+        np.testing.assert_allclose(im.cam_from_world.matrix(), other.cam_from_world.matrix(), atol=1e-12)
+        np.testing.assert_allclose(im.keypoints, other.keypoints, atol=1e-12)
+        np.testing.assert_array_equal(im.point3D_ids, other.point3D_ids)
+    assert a.points3D.keys() == b.points3D.keys()
+    for k, p in a.points3D.items():
+        np.testing.assert_allclose(p.xyz, b.points3D[k].xyz, atol=1e-12)
+        np.testing.assert_array_equal(p.rgb, b.points3D[k].rgb)
+        np.testing.assert_array_equal(p.track, b.points3D[k].track)
+
+
+@pytest.mark.parametrize("text", [False, True])
+def test_numpy_model_files_agree_with_pycolmap(tmp_path, text):
+    """The numpy reader/writer and pycolmap read each other's files (non-ASCII names, with spaces in
+    binary files: COLMAP's text reader ends a name at a space; an image without keypoints;
+    unregistered images left out as COLMAP does)."""
+    cams = {1: Camera("SIMPLE_RADIAL", 320, 240, np.array([300.0, 159.5, 119.5, 0.01])),
+            2: Camera("PINHOLE", 640, 480, np.array([500.0, 510, 319.5, 239.5]))}
+    rng = np.random.default_rng(1)
+    X = rng.uniform(-0.5, 0.5, size=(12, 3))
+    model = Model(cameras=cams)
+    for i, a in enumerate((0.0, 0.4, 0.8)):
+        pose = look_at(np.array([3.0 * np.cos(a), 3 * np.sin(a), 0.5]), np.zeros(3))
+        uv, _ = cams[1 + i % 2].project(pose.transform(X))
+        ids = np.arange(12) + 1
+        ids[::4] = -1
+        model.images[i + 1] = ImageRecord(f"vue{'_' if text else ' '}{i}{'_' if text else ' '}é.png", 1 + i % 2, pose, uv, ids)
+    model.images[4] = ImageRecord("empty.png", 1, look_at(np.array([3.0, 1, 1]), np.zeros(3)))
+    model.images[5] = ImageRecord("unregistered.png", 1, None)
+    for j in range(12):
+        if j % 4:
+            model.points3D[j + 1] = Point3D(X[j], np.array([[1, j], [2, j], [3, j]]), np.array([j, 2 * j, 3], np.uint8))
+    write_model(model, tmp_path / "np", text=text)
+    expected = Model(model.cameras, {i: im for i, im in model.images.items() if i != 5}, model.points3D)
+    _assert_same_model(read_model(tmp_path / "np"), expected)
+    rec = pycolmap.Reconstruction(str(tmp_path / "np"))
+    assert rec.num_reg_images() == 4 and rec.num_points3D() == 9
+    _assert_same_model(reconstruction_to_model(rec), expected)
+    rec = model_to_reconstruction(expected)
+    (tmp_path / "pc").mkdir()
+    rec.write_text(str(tmp_path / "pc")) if text else rec.write_binary(str(tmp_path / "pc"))
+    _assert_same_model(read_model(tmp_path / "pc"), expected)
+    (tmp_path / "pc" / ("points3D.txt" if text else "points3D.bin")).write_bytes(b"\x01\x02garbage")
+    with pytest.raises(ColmapModelError, match="points3D"):
+        read_model(tmp_path / "pc")
 
 
 def test_ply_roundtrip(tmp_path):

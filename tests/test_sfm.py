@@ -13,9 +13,9 @@ import pytest
 import helpers
 from dfsfm.data.scene import read_scene
 from dfsfm.data.synthetic import SyntheticConfig, generate
-from dfsfm.eval.poses import pairwise_pose_errors
+from dfsfm.geometry.pose_errors import pairwise_pose_errors
 from dfsfm.sfm import colmap
-from dfsfm.sfm.colmap import read_model
+from dfsfm.data.colmap_model import read_model
 from dfsfm.sfm.pipeline import SfMError, pixel_threshold, run_sfm
 from dfsfm.sfm.report import print_summary
 

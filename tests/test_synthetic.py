@@ -13,7 +13,7 @@ from dfsfm.data.scene import SceneFormatError, read_scene
 from dfsfm.data.synthetic import (SyntheticConfig, SyntheticError, bilinear, generate, parse_cli,
                                   read_depth_h5)
 from dfsfm.geometry import Camera, relative_pose, relative_pose_error
-from dfsfm.sfm.colmap import read_model
+from dfsfm.data.colmap_model import read_model
 
 SMALL = dict(num_views=6, width=200, height=150, seed=3)
 

@@ -159,6 +159,7 @@ def test_datamodule_mixes_real_homography_and_synthetic_sources(tmp_path):
     import torch
 
     from dfsfm.data.datamodule import TrackBagDataModule
+    from dfsfm.sfm.real_tracks import build_real_tracks
 
     scenes = tmp_path / "real"
     for seed in (5, 6):
@@ -173,7 +174,7 @@ def test_datamodule_mixes_real_homography_and_synthetic_sources(tmp_path):
     homography = {"photos": [str(photo)], "bags": 6, "val_bags": 2, "size": [160, 120]}
     dm = TrackBagDataModule(real=real, homography=homography, weights={"real": 1.0, "homography": 3.0},
                             bags_per_scene=4, val_bags_per_scene=2, max_tracks=16, max_views=3, perturbation=4.0,
-                            batch_size=1)
+                            batch_size=1, track_builder=build_real_tracks)
     dm.setup()
     parts = dm.parts["train"]
     assert set(parts) == {"real", "homography"}
@@ -189,11 +190,15 @@ def test_datamodule_mixes_real_homography_and_synthetic_sources(tmp_path):
         assert d.abs().max() <= 4.0
         break
     dm0 = TrackBagDataModule(real=real, homography=homography, weights={"real": 1.0, "homography": 0.0},
-                             bags_per_scene=2, val_bags_per_scene=1, max_tracks=8, max_views=3)
+                             bags_per_scene=2, val_bags_per_scene=1, max_tracks=8, max_views=3,
+                             track_builder=build_real_tracks)
     dm0.setup()
     assert set(dm0.parts["train"]) == {"real"} and set(dm0.parts["val"]) == {"real", "homography"}
     with pytest.raises(TrackDataError, match="data.weights.depth"):
         TrackBagDataModule(real=real, weights={"depth": 1.0})
     with pytest.raises(TrackDataError, match="does not exist"):
-        TrackBagDataModule(real={"train": [str(tmp_path / "nowhere")]}, bags_per_scene=1).setup()
+        TrackBagDataModule(real={"train": [str(tmp_path / "nowhere")]}, bags_per_scene=1,
+                           track_builder=build_real_tracks).setup()
+    with pytest.raises(TrackDataError, match="data.track_builder is not set"):
+        TrackBagDataModule(real=real, bags_per_scene=1).setup()
     assert torch.is_tensor(batch["gt"])

@@ -8,7 +8,8 @@ import torch
 from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 
-from dfsfm.models.module import RefinerModule, collate_bags, track_errors
+from dfsfm.data.megadepth import collate_bags
+from dfsfm.models.module import RefinerModule, track_errors
 from dfsfm.models.train import train
 
 ROOT = Path(__file__).resolve().parents[1]

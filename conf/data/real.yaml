@@ -1,5 +1,5 @@
 # Real calibrated scene folders (intrins/, poses/): ground-truth tracks from COLMAP SIFT triangulated
-# with the known poses held fixed (dfsfm/data/real_tracks.py), bags by co-visibility. Images are
+# with the known poses held fixed (dfsfm/sfm/real_tracks.py), bags by co-visibility. Images are
 # loaded for every bag, so any backbone trains on them (for a frozen DISK backbone, data=real_cached
 # is an order of magnitude faster). Validation scenes are left out of training.
 _target_: dfsfm.data.datamodule.TrackBagDataModule
@@ -18,3 +18,6 @@ num_workers: 0
 max_views: 5
 max_tracks: 128
 perturbation: 4.0
+track_builder:            # ground-truth tracks of a scene folder, built with COLMAP
+  _target_: dfsfm.sfm.real_tracks.build_real_tracks
+  _partial_: true

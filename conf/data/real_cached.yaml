@@ -1,5 +1,5 @@
 # Real calibrated scenes (scene folders with intrins/ and poses/), ground-truth tracks from SIFT
-# triangulated with the known poses (dfsfm/data/real_tracks.py), and the frozen backbone's features
+# triangulated with the known poses (dfsfm/sfm/real_tracks.py), and the frozen backbone's features
 # cached around them (dfsfm/data/feature_cache.py). Needs model.net.backbone=disk
 # model.net.train_backbone=false model.net.fusion=linear. Validation scenes are left out of training.
 _target_: dfsfm.data.feature_cache.CachedTrackDataModule
@@ -20,3 +20,6 @@ num_workers: 0
 max_views: 6
 tracks_per_item: 64
 perturbation: 4.0         # the largest per-axis error of r = 8 quantization
+track_builder:            # ground-truth tracks of a scene folder, built with COLMAP
+  _target_: dfsfm.sfm.real_tracks.build_real_tracks
+  _partial_: true

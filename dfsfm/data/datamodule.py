@@ -24,8 +24,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader
 
-from ..models.module import collate_bags
-from .megadepth import EXCLUDED_SCENES, SceneInfo, TrackBagDataset, TrackDataError, read_scene_info
+from .megadepth import EXCLUDED_SCENES, SceneInfo, TrackBagDataset, TrackDataError, collate_bags, read_scene_info
 
 
 def _scene_sources(spec) -> list[SceneInfo]:
@@ -98,8 +97,9 @@ class TrackBagDataModule(L.LightningDataModule):
                  bags_per_scene: int = 100, val_bags_per_scene: int = 10, batch_size: int = 2,
                  num_workers: int = 0, seed: int = 0, max_views: int = 6, max_edge: int = 840,
                  max_tracks: int = 256, grid_step: int = 8, perturbation: float = 7.0,
-                 covisibility: str = "auto"):
+                 covisibility: str = "auto", track_builder=None):
         super().__init__()
+        self.track_builder = track_builder  # scene folder -> RealTracks (conf: dfsfm.sfm.real_tracks.build_real_tracks)
         self.spec = {"train": train, "val": val, "synthetic": synthetic, "real": real, "homography": homography}
         self.weights = None if weights is None else {k: float(v) for k, v in _plain(weights).items()}
         for k, v in (self.weights or {}).items():
@@ -134,8 +134,9 @@ class TrackBagDataModule(L.LightningDataModule):
         return parts
 
     def _real(self, split: str, offset: int):
-        from .real_tracks import RealTrackBagDataset, RealTracksError, build_real_tracks
+        from .real_tracks import RealTrackBagDataset, RealTracksError
 
+        build_real_tracks = require_track_builder(self.track_builder)
         r = _plain(self.spec["real"])
         held_out = {f.resolve() for f in scene_folders(r.get("val"), "data.real.val")}
         folders = scene_folders(r.get(split), f"data.real.{split}")
@@ -184,3 +185,12 @@ class TrackBagDataModule(L.LightningDataModule):
     def val_dataloader(self):
         return DataLoader(self.datasets["val"], batch_size=self.batch_size, shuffle=False,
                           num_workers=self.num_workers, collate_fn=collate_bags)
+
+
+def require_track_builder(builder):
+    """The data module's `track_builder` (ground-truth tracks are built with COLMAP, in the SfM
+    layer, and handed in by configuration), or an error saying how to set it."""
+    if builder is None:
+        raise TrackDataError("data.track_builder is not set: real scene folders need a track builder, e.g. "
+                             "{_target_: dfsfm.sfm.real_tracks.build_real_tracks, _partial_: true}")
+    return builder

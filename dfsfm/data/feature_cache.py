@@ -315,7 +315,7 @@ class CachedTrackDataModule(L.LightningDataModule):
                  min_views: int = 3, max_error: float = 0.7, max_tracks: int | None = 3000, items: int = 2000,
                  val_items: int = 50, batch_size: int = 1, num_workers: int = 0, seed: int = 0,
                  max_views: int = 6, tracks_per_item: int = 64, perturbation: float = 4.0,
-                 homography=None, weights=None):
+                 homography=None, weights=None, track_builder=None):
         super().__init__()
         from .datamodule import _plain
 
@@ -325,6 +325,7 @@ class CachedTrackDataModule(L.LightningDataModule):
             if k not in ("real", "homography") or float(v) < 0:
                 raise TrackDataError(f"data.weights.{k}={v}: sources are real, homography; weights >= 0")
         self.spec = {"train": list(train or []), "val": list(val or [])}
+        self.track_builder = track_builder  # scene folder -> RealTracks (see TrackBagDataModule)
         self.track_opts = dict(max_edge=max_edge, min_views=min_views, max_error=max_error, max_tracks=max_tracks,
                                cache_dir=cache_dir)
         self.cache_dir, self.items = cache_dir, {"train": items, "val": val_items}
@@ -345,10 +346,12 @@ class CachedTrackDataModule(L.LightningDataModule):
         return out
 
     def setup(self, stage: str | None = None) -> None:
-        from .real_tracks import RealTracksError, build_real_tracks
+        from .datamodule import require_track_builder
+        from .real_tracks import RealTracksError
 
         if self.datasets:
             return
+        build_real_tracks = require_track_builder(self.track_builder)
         if self.net is None:
             raise TrackDataError("cached track data need the refiner (attach_network) to compute features")
         held_out = {f.resolve() for f in self._folders("val")}

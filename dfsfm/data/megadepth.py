@@ -284,6 +284,34 @@ def stack_views(images: list[np.ndarray]) -> np.ndarray:
     return stack
 
 
+def collate_bags(items: list[dict]) -> dict:
+    """Several bags (`BagSample.item()`) in one batch: their images stacked (zero-padded to a common
+    size) into `images (N, 3, H, W)`, their tracks concatenated into `index (T, V)` (rows into
+    `images`), `gt`, `coarse` `(T, V, 2)` and `valid (T, V)`, with V padded to the largest bag."""
+    import torch
+    import torch.nn.functional as F
+
+    H = max(it["images"].shape[-2] for it in items)
+    W = max(it["images"].shape[-1] for it in items)
+    V = max(it["images"].shape[0] for it in items)
+    images, index, gt, coarse, valid = [], [], [], [], []
+    offset = 0
+    for it in items:
+        n, _, h, w = it["images"].shape
+        images.append(F.pad(it["images"], (0, W - w, 0, H - h)))
+        T = it["gt"].shape[0]
+        idx = torch.zeros(T, V, dtype=torch.long)
+        idx[:, :n] = torch.arange(n) + offset
+        pad = V - n
+        index.append(idx)
+        gt.append(F.pad(it["gt"], (0, 0, 0, pad)))
+        coarse.append(F.pad(it["coarse"], (0, 0, 0, pad)))
+        valid.append(F.pad(it["valid"], (0, pad)))
+        offset += n
+    return {"images": torch.cat(images), "index": torch.cat(index), "gt": torch.cat(gt),
+            "coarse": torch.cat(coarse), "valid": torch.cat(valid)}
+
+
 class TrackBagDataset:
     """Track bags of one or more scenes, sampled once (seeded); each item is a `BagSample` as a dict
     of torch tensors: images (V, 3, H, W) float [0, 1], gt/coarse (T, V, 2), valid (T, V).
@@ -362,7 +390,7 @@ def read_megadepth_v1(scene_dir: str | Path, sfm_dir: str | Path, model: str = "
     with the COLMAP model ``<sfm_dir>/<model>/`` (MegaDepth_v1_SfM) giving poses, intrinsics and the
     3D points each image sees. Pair overlaps are the co-visibility ratio of each pair.
     """
-    from ..sfm.colmap import read_model  # the one pycolmap adapter
+    from .colmap_model import read_model
 
     scene_dir, sfm_dir = Path(scene_dir), Path(sfm_dir)
     imgs, depths = scene_dir / "dense0" / "imgs", scene_dir / "dense0" / "depths"

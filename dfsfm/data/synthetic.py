@@ -606,9 +606,9 @@ def sparse_model(camera: Camera, poses: list[Pose], depths: list[np.ndarray], im
 
     Seeds: every `step`-th pixel (random sub-pixel offset) of every depth map, back-projected and
     de-duplicated on a voxel grid; each point is observed by every view that sees it (depth test).
-    Returns a `dfsfm.sfm.colmap.Model` and the per-view visibility list.
+    Returns a `dfsfm.data.colmap_model.Model` and the per-view visibility list.
     """
-    from ..sfm.colmap import ImageRecord, Model, Point3D
+    from .colmap_model import ImageRecord, Model, Point3D
 
     seeds = []
     for pose, depth in zip(poses, depths):
@@ -797,7 +797,7 @@ def generate(cfg: SyntheticConfig, progress: bool = True) -> Path:
 
 def _write_megadepth(root: Path, name: str, scene: SceneModel, names, images, depths, rng,
                      step: int) -> dict:
-    from ..sfm.colmap import write_model
+    from .colmap_model import write_model
 
     md = root / "megadepth"
     img_dir, dep_dir = md / name / "images", md / name / "depths"

@@ -159,8 +159,8 @@ def _finite_or_none(x):
 
 def unit_metrics(unit: EvalUnit, result: RunResult, auc_thresholds, gt_cache: dict) -> dict:
     """Pose AUC, registration rate, triangulation accuracy / completeness and stage times of a run."""
-    from ..sfm.colmap import read_model
-    from .poses import focal_error_pct, pairwise_pose_errors, pose_auc, registration_rate
+    from ..data.colmap_model import read_model
+    from ..geometry.pose_errors import focal_error_pct, pairwise_pose_errors, pose_auc, registration_rate
     from .triangulation import accuracy_completeness, cloud_extent, umeyama
 
     final = (result.summary or {}).get("final_model", "coarse")

@@ -290,7 +290,7 @@ def read_mlp_alignment(path: Path) -> dict[str, np.ndarray]:
 
 def read_eth3d_scene(scene_dir: Path, tri: dict | None = None) -> EvalUnit:
     """One ETH3D scene (DSLR, undistorted) as a whole-scene unit (see the module docstring)."""
-    from ..sfm.colmap import read_model
+    from ..data.colmap_model import read_model
 
     tri = tri or {}
     img_root = scene_dir / "images"
@@ -352,7 +352,7 @@ def read_imc_calibration(path: Path) -> tuple[np.ndarray, Pose]:
     """`calibration_<stem>.h5` -> (K (3, 3), dfsfm pixel convention; cam_from_world)."""
     import h5py
 
-    from ..sfm.colmap import COLMAP_OFFSET
+    from ..data.colmap_model import COLMAP_OFFSET
 
     try:
         with h5py.File(path, "r") as f:

@@ -185,7 +185,7 @@ def plot_auc_vs_threshold(results: dict, path: Path, max_threshold: float = 20.0
     plt = _pyplot()
     if plt is None:
         return False
-    from .poses import pose_auc
+    from ..geometry.pose_errors import pose_auc
 
     ts = np.linspace(1.0, max_threshold, 39)
     fig, ax = plt.subplots(figsize=(6, 4), dpi=100)

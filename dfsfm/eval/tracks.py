@@ -50,7 +50,7 @@ def evaluate_tracks(cfg: DictConfig, progress: bool = True) -> dict:
     max_tracks, perturbation, max_edge, root. Returns {variant: {before: {...}, after: {...}}}."""
     from ..data.datamodule import synthetic_sources
     from ..data.megadepth import TrackBagDataset
-    from ..models.module import collate_bags
+    from ..data.megadepth import collate_bags
 
     t = cfg.tracks
     net = load_refiner(t.ckpt)
@@ -247,7 +247,8 @@ def real_scene_folders(cfg: DictConfig) -> list[Path]:
 def evaluate_real_tracks(cfg: DictConfig, progress: bool = True) -> dict:
     """`cfg.tracks.real` on every scene folder -> {scene: {"tracks": T, "observations": M,
     protocol: {row: stats}}}."""
-    from ..data.real_tracks import RealTracksError, build_real_tracks
+    from ..data.real_tracks import RealTracksError
+    from ..sfm.real_tracks import build_real_tracks
 
     t, r = cfg.tracks, cfg.tracks.real
     check_choices(r.rows, r.protocols)  # bad choices and a missing checkpoint fail before any track is built

@@ -1,9 +1,5 @@
-"""LightningModule training the multi-view refiner, and the collation of track bags into batches.
-
-A batch holds several bags: their images are stacked (zero-padded to a common size) into
-`images (N, 3, H, W)`, their tracks concatenated into `index (T, V)` (rows into `images`),
-`gt`, `coarse` `(T, V, 2)` and `valid (T, V)`, with V padded to the largest bag.
-"""
+"""LightningModule training the multi-view refiner on batches of track bags
+(`dfsfm.data.megadepth.collate_bags`)."""
 
 from __future__ import annotations
 
@@ -11,31 +7,8 @@ from typing import Any
 
 import lightning as L
 import torch
-import torch.nn.functional as F
 
 from .refiner import MultiViewRefiner, refinement_loss
-
-
-def collate_bags(items: list[dict]) -> dict:
-    H = max(it["images"].shape[-2] for it in items)
-    W = max(it["images"].shape[-1] for it in items)
-    V = max(it["images"].shape[0] for it in items)
-    images, index, gt, coarse, valid = [], [], [], [], []
-    offset = 0
-    for it in items:
-        n, _, h, w = it["images"].shape
-        images.append(F.pad(it["images"], (0, W - w, 0, H - h)))
-        T = it["gt"].shape[0]
-        idx = torch.zeros(T, V, dtype=torch.long)
-        idx[:, :n] = torch.arange(n) + offset
-        pad = V - n
-        index.append(idx)
-        gt.append(F.pad(it["gt"], (0, 0, 0, pad)))
-        coarse.append(F.pad(it["coarse"], (0, 0, 0, pad)))
-        valid.append(F.pad(it["valid"], (0, pad)))
-        offset += n
-    return {"images": torch.cat(images), "index": torch.cat(index), "gt": torch.cat(gt),
-            "coarse": torch.cat(coarse), "valid": torch.cat(valid)}
 
 
 def track_errors(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> dict[str, torch.Tensor]:

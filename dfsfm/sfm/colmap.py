@@ -1,8 +1,9 @@
 """The one module that talks to pycolmap's C++ types.
 
-Everything outside passes numpy arrays and the small dataclasses below. Pixel origin: dfsfm puts
-the centre of the top-left pixel at (0, 0); COLMAP at (0.5, 0.5). `to_colmap_xy` /
-`from_colmap_xy` and the camera converters here are the only places that add or remove the 0.5.
+Everything outside passes numpy arrays and the plain model values of `dfsfm.data.colmap_model`
+(which also reads and writes COLMAP's files without pycolmap). Pixel origin: dfsfm puts the centre
+of the top-left pixel at (0, 0); COLMAP at (0.5, 0.5); the converters of `dfsfm.data.colmap_model`
+are the only places that add or remove the 0.5, and the ones here go through them.
 
 Poses are `cam_from_world` (`dfsfm.geometry.Pose`), as in COLMAP.
 """
@@ -10,57 +11,30 @@ Poses are `cam_from_world` (`dfsfm.geometry.Pose`), as in COLMAP.
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pycolmap
 from tqdm import tqdm
 
+from ..data import colmap_model
+from ..data.colmap_model import (ImageRecord, Model, Point3D, camera_from_colmap_params, camera_to_colmap_params,
+                                  from_colmap_xy, to_colmap_xy)
 from ..geometry import Camera, Pose
-
-COLMAP_OFFSET = 0.5  # COLMAP pixel centre of the top-left pixel
-
-
-def to_colmap_xy(xy: np.ndarray) -> np.ndarray:
-    """dfsfm pixels `(..., 2)` -> COLMAP pixels."""
-    return np.asarray(xy, dtype=np.float64) + COLMAP_OFFSET
-
-
-def from_colmap_xy(xy: np.ndarray) -> np.ndarray:
-    """COLMAP pixels `(..., 2)` -> dfsfm pixels."""
-    return np.asarray(xy, dtype=np.float64) - COLMAP_OFFSET
 
 
 # ---- cameras and poses --------------------------------------------------------------------------
 def camera_to_colmap(camera: Camera, camera_id: int) -> pycolmap.Camera:
-    p = np.asarray(camera.params, dtype=np.float64).copy()
-    if camera.model == "PINHOLE":
-        p[2:4] += COLMAP_OFFSET
-    elif camera.model == "SIMPLE_RADIAL":
-        p[1:3] += COLMAP_OFFSET
-    cam = pycolmap.Camera.create_from_model_name(camera_id, camera.model, float(p[0]), camera.width,
-                                                 camera.height)
+    model, p = camera_to_colmap_params(camera)
+    cam = pycolmap.Camera.create_from_model_name(camera_id, model, float(p[0]), camera.width, camera.height)
     cam.params = p
     return cam
 
 
 def camera_from_colmap(cam: pycolmap.Camera) -> Camera:
-    model = cam.model.name
-    p = np.asarray(cam.params, dtype=np.float64).copy()
-    if model == "SIMPLE_PINHOLE":  # (f, cx, cy)
-        model, p = "PINHOLE", np.array([p[0], p[0], p[1], p[2]])
-    elif model == "RADIAL":  # (f, cx, cy, k1, k2): keep k1 only when k2 is zero
-        if abs(p[4]) > 1e-12:
-            raise ValueError("RADIAL cameras with k2 != 0 are not supported")
-        model, p = "SIMPLE_RADIAL", p[:4]
-    if model == "PINHOLE":
-        p[2:4] -= COLMAP_OFFSET
-    elif model == "SIMPLE_RADIAL":
-        p[1:3] -= COLMAP_OFFSET
-    else:
-        raise ValueError(f"unsupported COLMAP camera model {model}")
-    return Camera(model, int(cam.width), int(cam.height), p)
+    return camera_from_colmap_params(cam.model.name, int(cam.width), int(cam.height), cam.params)
 
 
 def pose_to_colmap(pose: Pose) -> pycolmap.Rigid3d:
@@ -71,42 +45,7 @@ def pose_from_colmap(rigid: pycolmap.Rigid3d) -> Pose:
     return Pose.from_matrix(np.asarray(rigid.matrix(), dtype=np.float64))
 
 
-# ---- numpy-side model ---------------------------------------------------------------------------
-@dataclass
-class ImageRecord:
-    name: str
-    camera_id: int
-    cam_from_world: Pose | None  # None: not registered
-    keypoints: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (K, 2) dfsfm pixels
-    point3D_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (K,), -1: none
-
-
-@dataclass
-class Point3D:
-    xyz: np.ndarray  # (3,) world
-    track: np.ndarray  # (L, 2) int64 rows (image_id, keypoint index)
-    rgb: np.ndarray = field(default_factory=lambda: np.zeros(3, np.uint8))
-    error: float = 0.0  # mean reprojection error, pixels (from COLMAP)
-
-
-@dataclass
-class Model:
-    """A sparse SfM model in numpy form: ids are COLMAP ids."""
-
-    cameras: dict[int, Camera] = field(default_factory=dict)
-    images: dict[int, ImageRecord] = field(default_factory=dict)
-    points3D: dict[int, Point3D] = field(default_factory=dict)
-
-    def image_id(self, name: str) -> int:
-        for i, im in self.images.items():
-            if im.name == name:
-                return i
-        raise KeyError(name)
-
-    def registered(self) -> list[int]:
-        return sorted(i for i, im in self.images.items() if im.cam_from_world is not None)
-
-
+# ---- numpy-side model (dfsfm.data.colmap_model) <-> pycolmap ----------------------------------------
 def model_to_reconstruction(model: Model) -> pycolmap.Reconstruction:
     rec = pycolmap.Reconstruction()
     for cid, cam in model.cameras.items():
@@ -153,14 +92,16 @@ def reconstruction_to_model(rec: pycolmap.Reconstruction) -> Model:
 
 
 def write_model(model: Model | pycolmap.Reconstruction, path: str | Path, text: bool = False) -> Path:
-    """Write a COLMAP model (binary by default) into folder `path` (created)."""
+    """Write a COLMAP model (binary by default) into folder `path` (created): a pycolmap
+    reconstruction with pycolmap, a numpy `Model` with `dfsfm.data.colmap_model.write_model`."""
+    if not isinstance(model, pycolmap.Reconstruction):
+        return colmap_model.write_model(model, path, text)
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    rec = model if isinstance(model, pycolmap.Reconstruction) else model_to_reconstruction(model)
     if text:
-        rec.write_text(str(path))
+        model.write_text(str(path))
     else:
-        rec.write_binary(str(path))
+        model.write_binary(str(path))
     return path
 
 
@@ -185,10 +126,6 @@ def read_reconstruction(path: str | Path) -> pycolmap.Reconstruction:
     if not path.is_dir() or not any((path / f).exists() for f in ("cameras.bin", "cameras.txt")):
         raise FileNotFoundError(f"no COLMAP model (cameras.bin / cameras.txt) in {path}")
     return pycolmap.Reconstruction(str(path))
-
-
-def read_model(path: str | Path) -> Model:
-    return reconstruction_to_model(read_reconstruction(path))
 
 
 # ---- database, verification, mapping -------------------------------------------------------------
@@ -437,23 +374,46 @@ def map_global(db_path: str | Path, image_dir: str | Path, out_dir: str | Path, 
 
 
 def sift_database(db_path: str | Path, image_dir: str | Path, names: list[str], single_camera: bool,
-                  max_num_features: int, max_image_size: int, ransac_max_error: float,
-                  num_threads: int, sequential_overlap: int | None = None) -> None:
-    """COLMAP's own SIFT extraction + matching + verification (the detector-based baseline)."""
+                  max_num_features: int | None, max_image_size: int, ransac_max_error: float | None,
+                  num_threads: int, sequential_overlap: int | None = None,
+                  known_cameras: dict[str, Camera] | None = None) -> dict[str, tuple[int, int]]:
+    """COLMAP's own SIFT extraction + matching + verification into a new database (the
+    detector-based baseline; the ground-truth tracks of `dfsfm.sfm.real_tracks`). None keeps
+    COLMAP's default for `max_num_features` / `ransac_max_error`. With `known_cameras` (name ->
+    PINHOLE camera of the image's size) each image gets its own camera holding it, with a prior
+    focal length. Returns name -> (image_id, camera_id); `ValueError` names an image COLMAP could
+    not read or read at another size."""
     db_path = Path(db_path)
     if db_path.exists():
         db_path.unlink()
     reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = "SIMPLE_RADIAL"
+    reader.camera_model = "PINHOLE" if known_cameras else "SIMPLE_RADIAL"
     ext = pycolmap.FeatureExtractionOptions()
     ext.num_threads = int(num_threads)
     ext.max_image_size = int(max_image_size)
-    ext.sift.max_num_features = int(max_num_features)
+    if max_num_features is not None:
+        ext.sift.max_num_features = int(max_num_features)
     mode = pycolmap.CameraMode.SINGLE if single_camera else pycolmap.CameraMode.PER_IMAGE
-    pycolmap.extract_features(str(db_path), str(image_dir), image_names=names, camera_mode=mode,
+    pycolmap.extract_features(str(db_path), str(image_dir), image_names=list(names), camera_mode=mode,
                               reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu)
+    ids = {}
+    with pycolmap.Database.open(str(db_path)) as db:
+        for image in db.read_all_images():
+            ids[image.name] = (int(image.image_id), int(image.camera_id))
+            if known_cameras:
+                known, old = known_cameras[image.name], db.read_camera(image.camera_id)
+                if (int(old.width), int(old.height)) != (known.width, known.height):
+                    raise ValueError(f"{Path(image_dir) / image.name}: COLMAP read it as {old.width}x{old.height}, "
+                                     f"expected {known.width}x{known.height}")
+                cam = camera_to_colmap(known, image.camera_id)
+                cam.has_prior_focal_length = True
+                db.update_camera(cam)
+    missing = [n for n in names if n not in ids]
+    if missing:
+        raise ValueError(f"{Path(image_dir) / missing[0]}: COLMAP could not read this image")
     verif = pycolmap.TwoViewGeometryOptions()  # COLMAP's defaults but the threshold
-    verif.ransac.max_error = float(ransac_max_error)
+    if ransac_max_error is not None:
+        verif.ransac.max_error = float(ransac_max_error)
     verif.ransac.random_seed = 0
     match = pycolmap.FeatureMatchingOptions()
     match.num_threads = int(num_threads)
@@ -465,6 +425,18 @@ def sift_database(db_path: str | Path, image_dir: str | Path, names: list[str], 
     else:
         pycolmap.match_exhaustive(str(db_path), matching_options=match, verification_options=verif,
                                   device=pycolmap.Device.cpu)
+    return ids
+
+
+@contextmanager
+def quiet_logs():
+    """COLMAP's log at warnings and above inside the block, as it was after."""
+    level = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 2
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = level
 
 
 def set_log_level(verbose: bool) -> None:

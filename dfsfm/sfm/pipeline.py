@@ -13,7 +13,13 @@ coarse.ply             its points
 refined_iter<k>/       the model after refinement iteration k
 refined/, refined.ply  the final refined model and its points
 summary.json           counts, errors, time and peak memory per stage and per refinement iteration
+config.yaml, sfm.log   the run's configuration and log
+previous/              the results of the run before this one, moved aside when this one started
 ```
+
+The stages' parts live beside it: `inputs` (the images), `cameras`, `stages` (time, memory, fault
+points), `options` (checks, `SfMError`), `colmap` (pycolmap), `match_cache`, `matchers`, `pairs`,
+`orientation`, `filters`, `quantization`, `refinement`, `report`.
 """
 
 from __future__ import annotations
@@ -23,10 +29,7 @@ import logging
 import os
 import shutil
 import tempfile
-import threading
-import time
-from contextlib import contextmanager, nullcontext
-from dataclasses import dataclass, field
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -35,222 +38,13 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from ..data.files import FolderLock, FolderLockedError, file_sha1
-from ..data.images import ImageReadError, focal_px_from_exif, list_images, load_image, read_exif_focal
-from ..data.scene import SceneFormatError, read_scene
-from ..geometry import Camera
+from .cameras import (CAMERA_MODES, DISTORTION_MODES, build_cameras, distortion_choice, distortion_mode,
+                      focal_warnings)
+from .inputs import ImageSet, resolve_inputs
+from .options import SfMError, require
+from .stages import StageLog, fault_point, thread_count
 
 log = logging.getLogger("dfsfm")
-
-
-class SfMError(RuntimeError):
-    """A run that cannot go on; the message says why and names the input or option."""
-
-
-# ---- resources -----------------------------------------------------------------------------------
-def _rss_bytes() -> int:
-    try:
-        with open("/proc/self/statm") as f:
-            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-    except OSError:  # not Linux: the process-lifetime peak is the best we have
-        import resource
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-
-
-def thread_count(num_threads) -> int:
-    """`num_threads` as COLMAP reads it: -1 (or anything below 1) is every core this process may use."""
-    n = int(num_threads)
-    if n >= 1:
-        return n
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
-
-
-KILL_AT_ENV = "DFSFM_KILL_AT"
-
-
-def fault_point(point: str) -> None:
-    """Fault injection for the crash tests: with ``DFSFM_KILL_AT=<point>`` in the environment the
-    process kills itself with SIGKILL here, as a crash, an OOM kill or a power cut would stop it
-    (no cleanup, no flush). Points: a stage's name at its start (`StageLog.stage`, e.g. `mapping`,
-    `refine_iter1`) and `matched:<n>` once n pairs of the matching stage are on disk."""
-    if os.environ.get(KILL_AT_ENV) == point:
-        import signal
-
-        os.kill(os.getpid(), signal.SIGKILL)
-
-
-@dataclass
-class StageLog:
-    stages: dict = field(default_factory=dict)
-
-    @contextmanager
-    def stage(self, name: str):
-        """Time a stage and sample its peak resident memory."""
-        fault_point(name)
-        peak = [_rss_bytes()]
-        stop = threading.Event()
-
-        def sample():
-            while not stop.wait(0.05):
-                peak[0] = max(peak[0], _rss_bytes())
-
-        t = threading.Thread(target=sample, daemon=True)
-        t.start()
-        start = time.perf_counter()
-        try:
-            yield
-        finally:
-            stop.set()
-            t.join()
-            peak[0] = max(peak[0], _rss_bytes())
-            self.stages[name] = {"seconds": round(time.perf_counter() - start, 3),
-                                 "peak_memory_mb": round(peak[0] / 2 ** 20, 1)}
-
-
-# ---- inputs --------------------------------------------------------------------------------------
-@dataclass
-class ImageSet:
-    image_dir: Path
-    names: list[str]
-    sizes: dict[str, tuple[int, int]]  # name -> (W, H) of the upright image
-    paths: dict[str, Path]
-    intrinsics: dict[str, np.ndarray] | None = None  # from a scene folder's intrins/
-    poses: dict | None = None  # name -> cam_from_world Pose, from a scene folder's poses/
-    skipped: dict[str, str] = field(default_factory=dict)  # name -> why it was left out
-    digests: dict[str, str] = field(default_factory=dict)  # name -> SHA-1 of the file
-    cache_size: int = 64  # decoded images kept in memory by `load`
-    _cache: dict = field(default_factory=dict, repr=False)
-
-    def load(self, name: str) -> np.ndarray:
-        """The decoded image (H, W, 3) uint8, from a small in-memory cache shared by the stages."""
-        if name not in self._cache:
-            if len(self._cache) >= self.cache_size:
-                self._cache.pop(next(iter(self._cache)))
-            self._cache[name] = load_image(self.paths[name])
-        return self._cache[name]
-
-
-def resolve_inputs(cfg: DictConfig, progress: bool = True) -> ImageSet:
-    """The image folder of `cfg.images` (a folder of images or a scene folder), checked."""
-    if cfg.images is None:
-        root = make_demo_scene(cfg, progress)
-    else:
-        root = Path(str(cfg.images)).expanduser()
-    if not root.exists():
-        raise SfMError(f"images={root}: no such folder")
-    if not root.is_dir():
-        raise SfMError(f"images={root}: not a folder (give a folder of images or a scene folder)")
-    intrinsics = poses = None
-    if (root / "images").is_dir():
-        image_dir = root / "images"
-        try:
-            scene = read_scene(root)
-        except SceneFormatError as e:
-            if cfg.camera.known_intrinsics:
-                raise SfMError(str(e)) from e
-            log.warning("scene folder ground truth ignored: %s", e)
-            scene = None
-        if scene is not None and scene.has_intrinsics:
-            intrinsics = {v.name: v.K for v in scene.views}
-        if scene is not None and scene.has_poses:
-            poses = {v.name: v.cam_from_world for v in scene.views}
-    else:
-        image_dir = root
-    paths = list_images(image_dir)
-    if not paths:
-        raise SfMError(f"images={root}: no image files in {image_dir}")
-    names, sizes, ok_paths, skipped, digests, by_digest = [], {}, {}, {}, {}, {}
-    for p in tqdm(paths, desc="read images", unit="img", disable=not progress or len(paths) < 50):
-        try:
-            img = load_image(p)
-        except ImageReadError as e:
-            log.warning("skipping %s", e)
-            skipped[p.name] = str(e)
-            continue
-        digest = file_sha1(p)
-        if digest in by_digest:  # a copy adds nothing but a pair of zero baseline
-            skipped[p.name] = f"a byte-identical copy of {by_digest[digest]}"
-            log.warning("skipping %s: %s", p, skipped[p.name])
-            continue
-        by_digest[digest] = p.name
-        names.append(p.name)
-        digests[p.name] = digest
-        sizes[p.name] = (img.shape[1], img.shape[0])
-        ok_paths[p.name] = p
-    large = [n for n in names if max(sizes[n]) > LARGE_IMAGE_PX]
-    if large:
-        w, h = max((sizes[n] for n in large), key=max)
-        log.info("%d image(s) are larger than %d px (largest %dx%d, %.0f MB decoded): they are kept at full "
-                 "size; matching sees them at matcher.resize_max, refinement at refine.max_edge",
-                 len(large), LARGE_IMAGE_PX, w, h, w * h * 3 / 2 ** 20)
-    if len(names) < 2:
-        raise SfMError(f"images={root}: {len(names)} readable image(s) in {image_dir}; SfM needs at least 2")
-    if cfg.camera.known_intrinsics and intrinsics is None:
-        raise SfMError(f"camera.known_intrinsics=true but {root} has no intrins/ folder with a K per image")
-    if cfg.mapping.mapper == "known_poses" and poses is None:
-        raise SfMError(f"mapping.mapper=known_poses but {root} is not a scene folder with a poses/ file per image")
-    return ImageSet(image_dir, names, sizes, ok_paths, intrinsics, poses, skipped, digests)
-
-
-LARGE_IMAGE_PX = 4000  # longest side above which a run says how it handles the image
-
-
-def make_demo_scene(cfg: DictConfig, progress: bool = True) -> Path:
-    """Generate (once; cached by configuration) the small synthetic scene used when no images are given."""
-    from ..data.synthetic import SyntheticConfig, generate
-
-    demo = OmegaConf.to_container(cfg.demo, resolve=True)
-    out = Path(demo.pop("out"))
-    # the demo folder belongs to dfsfm: a changed demo configuration replaces it
-    return generate(SyntheticConfig(out=str(out), overwrite=True, **demo), progress=progress)
-
-
-# ---- cameras -------------------------------------------------------------------------------------
-def build_cameras(cfg: DictConfig, images: ImageSet):
-    """COLMAP cameras and the camera of each image.
-
-    Unknown intrinsics (default): SIMPLE_RADIAL, focal from EXIF when present, else
-    `camera.focal_prior_factor * max(W, H)` (COLMAP's default prior, 1.2), principal point at the
-    image centre, k = 0; refined by bundle adjustment. `camera.mode=single` shares one camera among
-    images of the same size, `per_image` gives each its own, `auto` is `single` when every image has
-    the same size and EXIF camera make/model (or none), else `per_image`.
-    `camera.known_intrinsics=true`: PINHOLE from the scene folder's intrins/, kept fixed.
-    Returns (cameras: id -> (Camera, has_prior_focal), image_camera: name -> id, focal_sources).
-    """
-    mode = cfg.camera.mode
-    if mode not in ("auto", "single", "per_image"):
-        raise SfMError(f"camera.mode={mode!r} is not one of auto, single, per_image")
-    exif = {} if cfg.camera.known_intrinsics else {n: read_exif_focal(images.paths[n]) or {} for n in images.names}
-    if mode == "auto":
-        bodies = {(images.sizes[n], exif.get(n, {}).get("make"), exif.get(n, {}).get("model"))
-                  for n in images.names}
-        mode = "single" if len(bodies) == 1 else "per_image"
-    cameras: dict[int, tuple[Camera, bool]] = {}
-    image_camera: dict[str, int] = {}
-    sources = {"exif": 0, "prior": 0, "known": 0}
-    shared: dict[tuple, int] = {}
-    for name in images.names:
-        w, h = images.sizes[name]
-        if cfg.camera.known_intrinsics:
-            K = images.intrinsics[name]
-            cam, prior = Camera.from_K(K, w, h), True
-            sources["known"] += 1
-            key = (w, h, tuple(np.round(K.ravel(), 6))) if mode == "single" else name
-        else:
-            f = focal_px_from_exif(exif[name] or None, w, h)
-            prior = f is not None
-            sources["exif" if prior else "prior"] += 1
-            if f is None:
-                f = float(cfg.camera.focal_prior_factor) * max(w, h)
-            cam = Camera("SIMPLE_RADIAL", w, h, np.array([f, (w - 1) / 2, (h - 1) / 2, 0.0]))
-            key = (w, h) if mode == "single" else name
-        if key not in shared:
-            shared[key] = len(cameras) + 1
-            cameras[shared[key]] = (cam, prior)
-        image_camera[name] = shared[key]
-    return cameras, image_camera, {"mode": mode, **sources}
 
 
 # ---- the task ------------------------------------------------------------------------------------
@@ -258,84 +52,36 @@ MAPPERS = ("incremental", "global", "known_poses")
 
 
 def validate_config(cfg: DictConfig) -> None:
-    for key in ("r", "detector_r"):
-        _require(cfg, f"quantization.{key}", lambda v: v >= 0, "a number >= 0 (0 disables quantization)")
+    """Every option a run reads, checked before anything runs: `SfMError` naming the first bad one."""
+    from .orientation import OrientationSettings
     from .refinement import RefineSettings
 
-    try:
-        RefineSettings.from_config(cfg.refine)
-    except ValueError as e:
-        raise SfMError(str(e)) from e
-    from .orientation import OrientationSettings
+    def number(option, ok, what):
+        require(OmegaConf.select(cfg, option), option, ok, what)
 
     try:
+        for key in ("r", "detector_r"):
+            number(f"quantization.{key}", lambda v: v >= 0, "a number >= 0 (0 disables quantization)")
+        RefineSettings.from_config(cfg.refine)
         OrientationSettings.from_config(cfg.orientation)
+        require(cfg.camera.mode, "camera.mode", lambda v: v in CAMERA_MODES, f"one of {', '.join(CAMERA_MODES)}",
+                number=False)
+        number("mapping.attempts", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1")
+        require(cfg.mapping.mapper, "mapping.mapper", lambda v: v in MAPPERS, f"one of {', '.join(MAPPERS)}",
+                number=False)
+        for option in ("verification.min_inlier_ratio", "verification.weak_pair_min_inlier_ratio"):
+            number(option, lambda v: 0 <= v < 1, "a number in [0, 1)")
+        number("verification.keep_top_k", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1")
+        require(cfg.camera.distortion, "camera.distortion", lambda v: v in DISTORTION_MODES,
+                f"one of {', '.join(DISTORTION_MODES)}", number=False)
+        for option in ("camera.distortion_min_outer", "camera.distortion_min_outer_mapping"):
+            number(option, lambda v: 0 <= v <= 1, "a number in [0, 1]")
     except ValueError as e:
         raise SfMError(str(e)) from e
-    _require(cfg, "mapping.attempts", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1")
-    if cfg.mapping.mapper not in MAPPERS:
-        raise SfMError(f"mapping.mapper={cfg.mapping.mapper!r} is not one of {', '.join(MAPPERS)}")
     if cfg.mapping.mapper == "known_poses" and cfg.matcher.get("name") == "sift":
         raise SfMError("mapping.mapper=known_poses needs a dfsfm matcher (matcher=sift writes its own cameras)")
     for option in ("verification.ransac_max_error", "mapping.max_error"):
         pixel_threshold(OmegaConf.select(cfg, option), 0, option)
-    for option in ("verification.min_inlier_ratio", "verification.weak_pair_min_inlier_ratio"):
-        _require(cfg, option, lambda v: 0 <= v < 1, "a number in [0, 1)")
-    _require(cfg, "verification.keep_top_k", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1")
-    if cfg.camera.distortion not in DISTORTION_MODES:
-        raise SfMError(f"camera.distortion={cfg.camera.distortion!r} is not one of {', '.join(DISTORTION_MODES)}")
-    for option in ("camera.distortion_min_outer", "camera.distortion_min_outer_mapping"):
-        _require(cfg, option, lambda v: 0 <= v <= 1, "a number in [0, 1]")
-
-
-def _require(cfg: DictConfig, option: str, ok, what: str) -> None:
-    """A numeric option (not a bool) for which `ok(value)` holds, else an error naming it."""
-    v = OmegaConf.select(cfg, option)
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not ok(v):
-        raise SfMError(f"{option}={v!r} must be {what}")
-
-
-DISTORTION_MODES = ("auto", "refine", "fixed")
-
-
-def distortion_mode(cfg: DictConfig) -> str:
-    """`camera.distortion`, or `known` with `camera.known_intrinsics` (cameras held as given)."""
-    return "known" if cfg.camera.known_intrinsics else str(cfg.camera.distortion)
-
-
-def distortion_choice(cfg: DictConfig, observations, stage: str = "refinement", quantized: bool = True) -> dict:
-    """Whether a stage's bundle adjustments refine the cameras' radial distortion k
-    (`camera.distortion`), from `observations` (`(xy, W, H)` per image): before mapping the
-    verified matches' keypoints (`colmap.verified_observations`), before refinement the coarse
-    model's tracks (`colmap.model_observations`).
-
-    `auto` refines k when at least a share of the observations lie in the outer image
-    (`colmap.outer_fraction`) — `camera.distortion_min_outer` in refinement,
-    `camera.distortion_min_outer_mapping` in mapping (`stage`) — else sets it to 0 and holds it
-    there. Near the centre k and the focal length move points alike: on temple_sparse, an object
-    in the middle of the frame (3 % of the model's observations outer, 7 % of the verified matches),
-    a free k ran from -0.04 to -0.68 during refinement and the focal error grew from 1.3 % to 7.7 %.
-    In mapping, `auto` holds k only for keypoints snapped to a grid (`quantized`), whose +-r/2
-    noise swamps a distortion signal; raw keypoints (SIFT, ALIKED) keep COLMAP's free k, whose
-    check on implausible camera parameters rejects wrong registrations (ALIKED on temple with k
-    held: 16/16 images registered, most of them wrong). Mapping's bar is the lower one: holding k
-    in mapping took temple's refined focal error from 5.1 % to 3.6 %, but cost the synthetic
-    texture-poor scene (16 % of its verified matches outer) pose accuracy, AUC@5 32.6 -> 20.0 on
-    average over four seeds. `fixed` always holds k at 0, `refine` always refines it (COLMAP's
-    behaviour).
-    """
-    from .colmap import outer_fraction
-
-    bars = {"mapping": cfg.camera.distortion_min_outer_mapping, "refinement": cfg.camera.distortion_min_outer}
-    if stage not in bars:
-        raise ValueError(f"stage={stage!r} is not mapping or refinement")
-    frac = outer_fraction(observations)
-    mode = distortion_mode(cfg)
-    if mode == "auto":
-        refined = not quantized or (frac is not None and frac >= float(bars[stage]))
-    else:
-        refined = mode == "refine"
-    return {"refined": bool(refined), "outer_fraction": None if frac is None else round(frac, 4)}
 
 
 RAW_KEYPOINT_THRESHOLD_PX = 4.0  # COLMAP's default, for keypoints that are not snapped to a grid
@@ -446,7 +192,7 @@ def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]],
         cache_lock = FolderLock(cache_dir, "match cache").acquire() if cache_dir != out / "cache" else None
     except FolderLockedError as e:
         raise SfMError(str(e)) from e
-    with cache_lock or nullcontext(), MatchCache(cache_dir, matcher.config_key()) as cache:
+    with _released(cache_lock), MatchCache(cache_dir, matcher.config_key()) as cache:
         todo = [j for j in jobs if key(j) not in cache]
         if len(todo) < len(jobs):
             log.info("match cache: %d of %d pairs already matched", len(jobs) - len(todo), len(jobs))
@@ -470,6 +216,16 @@ def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]],
         forward = {p: found[(p, False)] for p in pairs}
         backward = {p: found[(p, True)] for p in pairs} if both_ways else {}
     return forward, backward, matcher
+
+
+@contextmanager
+def _released(lock):
+    """Release an acquired `FolderLock` (or nothing, for None) when the block ends."""
+    try:
+        yield
+    finally:
+        if lock is not None:
+            lock.release()
 
 
 def filter_matches(cfg: DictConfig, images: ImageSet, forward: dict, backward: dict):
@@ -848,24 +604,3 @@ def _without_degenerate(models: dict, rejected: list[str]) -> dict:
 def _model_rank(rec):
     """Largest first: most registered images, then most points."""
     return (-rec.num_reg_images(), -rec.num_points3D())
-
-
-def focal_warnings(rec, plausible_ratio) -> list[str]:
-    """Cameras whose refined focal length is implausible for their image size.
-
-    A focal below `plausible_ratio[0] * max(W, H)` (a field of view wider than ~127 deg for 0.25) or
-    above `plausible_ratio[1] * max(W, H)` (narrower than ~10 deg for 6) usually means the model
-    collapsed (e.g. matches on a uniform background) or ran away (a weakly constrained camera).
-    """
-    from .colmap import camera_from_colmap
-
-    lo, hi = (float(v) for v in plausible_ratio)
-    out = []
-    for cid, c in sorted(rec.cameras.items()):
-        cam = camera_from_colmap(c)
-        ratio = float(cam.focal.max()) / max(cam.width, cam.height)
-        if not lo <= ratio <= hi:
-            out.append(f"camera {cid} ({cam.width}x{cam.height}): refined focal {float(cam.focal.max()):.1f} px "
-                       f"is {ratio:.2f} x the longest image side, outside camera.plausible_focal_ratio="
-                       f"[{lo}, {hi}]; the model is likely wrong")
-    return out

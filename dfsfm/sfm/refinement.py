@@ -26,6 +26,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from ..models.refiner import extract_patches
+from .options import require
 
 log = logging.getLogger("dfsfm")
 
@@ -315,8 +316,7 @@ class RefineSettings:
     @classmethod
     def from_config(cls, r) -> "RefineSettings":
         def need(key, ok, what):
-            if not ok(r[key]):
-                raise ValueError(f"refine.{key}={r[key]!r} must be {what}")
+            require(r[key], f"refine.{key}", ok, what, number=key != "reference")
 
         need("iterations", lambda v: isinstance(v, int) and v >= 0, "an integer >= 0 (0: coarse model only)")
         need("max_views", lambda v: isinstance(v, int) and v >= 2, "an integer >= 2")
@@ -370,7 +370,7 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
     and returns per-iteration statistics. `db_path` (or None) gives TA its correspondence graph;
     `turns` the quarter turns that make images upright (see `refine_observations`);
     `refine_distortion=False` sets the cameras' radial distortion to 0 and holds it there
-    (`pipeline.distortion_choice`)."""
+    (`cameras.distortion_choice`)."""
     from . import colmap
 
     names = {int(i): rec.images[i].name for i in rec.images}

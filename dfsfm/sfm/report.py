@@ -9,9 +9,9 @@ import numpy as np
 
 def gt_comparison(model_dir: Path, scene_root: Path) -> dict | None:
     """Pose errors of a model against a scene folder's poses/ (None without ground truth)."""
+    from ..data.colmap_model import read_model
     from ..data.scene import SceneFormatError, read_scene
-    from ..eval.poses import focal_error_pct, pairwise_pose_errors, pose_auc
-    from .colmap import read_model
+    from ..geometry.pose_errors import focal_error_pct, pairwise_pose_errors, pose_auc
 
     try:
         scene = read_scene(scene_root)
@@ -55,7 +55,7 @@ def _px(value) -> str:
 
 def _distortion(d: dict | None, refined: bool) -> str:
     """`; radial distortion (auto): held in mapping (7 % of matches outer), ...`: each stage's
-    choice and the share of its observations in the outer image (`pipeline.distortion_choice`)."""
+    choice and the share of its observations in the outer image (`cameras.distortion_choice`)."""
     if not d or d["mode"] == "known":
         return ""
     parts = []

@@ -1,4 +1,5 @@
-"""Multi-view pose metrics: pairwise relative pose errors and pose AUC.
+"""Multi-view pose errors and their metrics: pairwise relative pose errors, pose AUC, registration
+rate, focal error (used by the run's console report and by the benchmark).
 
 For every image pair (i, j) the error is the larger of the relative rotation angle and the angle
 between the relative translation directions (degrees), comparing ``cam_j_from_cam_i`` of the
@@ -10,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import Pose, relative_pose, relative_pose_error
+from .pose import Pose, relative_pose, relative_pose_error
 
 
 def pairwise_pose_errors(gt: dict[str, Pose], est: dict[str, Pose]) -> dict[str, np.ndarray]:

@@ -1,0 +1,121 @@
+"""The cameras of a run: how they are built (shared or per image, focal priors from EXIF), whether
+bundle adjustment refines their radial distortion, and warnings about implausible focal lengths."""
+
+from __future__ import annotations
+
+import numpy as np
+from omegaconf import DictConfig
+
+from ..data.images import focal_px_from_exif, read_exif_focal
+from ..geometry import Camera
+
+CAMERA_MODES = ("auto", "single", "per_image")
+
+
+def build_cameras(cfg: DictConfig, images):
+    """COLMAP cameras and the camera of each image.
+
+    Unknown intrinsics (default): SIMPLE_RADIAL, focal from EXIF when present, else
+    `camera.focal_prior_factor * max(W, H)` (COLMAP's default prior, 1.2), principal point at the
+    image centre, k = 0; refined by bundle adjustment. `camera.mode=single` shares one camera among
+    images of the same size, `per_image` gives each its own, `auto` is `single` when every image has
+    the same size and EXIF camera make/model (or none), else `per_image`.
+    `camera.known_intrinsics=true`: PINHOLE from the scene folder's intrins/, kept fixed.
+    Returns (cameras: id -> (Camera, has_prior_focal), image_camera: name -> id, focal_sources).
+    """
+    mode = cfg.camera.mode
+    if mode not in CAMERA_MODES:
+        raise ValueError(f"camera.mode={mode!r} must be one of {', '.join(CAMERA_MODES)}")
+    exif = {} if cfg.camera.known_intrinsics else {n: read_exif_focal(images.paths[n]) or {} for n in images.names}
+    if mode == "auto":
+        bodies = {(images.sizes[n], exif.get(n, {}).get("make"), exif.get(n, {}).get("model"))
+                  for n in images.names}
+        mode = "single" if len(bodies) == 1 else "per_image"
+    cameras: dict[int, tuple[Camera, bool]] = {}
+    image_camera: dict[str, int] = {}
+    sources = {"exif": 0, "prior": 0, "known": 0}
+    shared: dict[tuple, int] = {}
+    for name in images.names:
+        w, h = images.sizes[name]
+        if cfg.camera.known_intrinsics:
+            K = images.intrinsics[name]
+            cam, prior = Camera.from_K(K, w, h), True
+            sources["known"] += 1
+            key = (w, h, tuple(np.round(K.ravel(), 6))) if mode == "single" else name
+        else:
+            f = focal_px_from_exif(exif[name] or None, w, h)
+            prior = f is not None
+            sources["exif" if prior else "prior"] += 1
+            if f is None:
+                f = float(cfg.camera.focal_prior_factor) * max(w, h)
+            cam = Camera("SIMPLE_RADIAL", w, h, np.array([f, (w - 1) / 2, (h - 1) / 2, 0.0]))
+            key = (w, h) if mode == "single" else name
+        if key not in shared:
+            shared[key] = len(cameras) + 1
+            cameras[shared[key]] = (cam, prior)
+        image_camera[name] = shared[key]
+    return cameras, image_camera, {"mode": mode, **sources}
+
+
+DISTORTION_MODES = ("auto", "refine", "fixed")
+
+
+def distortion_mode(cfg: DictConfig) -> str:
+    """`camera.distortion`, or `known` with `camera.known_intrinsics` (cameras held as given)."""
+    return "known" if cfg.camera.known_intrinsics else str(cfg.camera.distortion)
+
+
+def distortion_choice(cfg: DictConfig, observations, stage: str = "refinement", quantized: bool = True) -> dict:
+    """Whether a stage's bundle adjustments refine the cameras' radial distortion k
+    (`camera.distortion`), from `observations` (`(xy, W, H)` per image): before mapping the
+    verified matches' keypoints (`colmap.verified_observations`), before refinement the coarse
+    model's tracks (`colmap.model_observations`).
+
+    `auto` refines k when at least a share of the observations lie in the outer image
+    (`colmap.outer_fraction`) — `camera.distortion_min_outer` in refinement,
+    `camera.distortion_min_outer_mapping` in mapping (`stage`) — else sets it to 0 and holds it
+    there. Near the centre k and the focal length move points alike: on temple_sparse, an object
+    in the middle of the frame (3 % of the model's observations outer, 7 % of the verified matches),
+    a free k ran from -0.04 to -0.68 during refinement and the focal error grew from 1.3 % to 7.7 %.
+    In mapping, `auto` holds k only for keypoints snapped to a grid (`quantized`), whose +-r/2
+    noise swamps a distortion signal; raw keypoints (SIFT, ALIKED) keep COLMAP's free k, whose
+    check on implausible camera parameters rejects wrong registrations (ALIKED on temple with k
+    held: 16/16 images registered, most of them wrong). Mapping's bar is the lower one: holding k
+    in mapping took temple's refined focal error from 5.1 % to 3.6 %, but cost the synthetic
+    texture-poor scene (16 % of its verified matches outer) pose accuracy, AUC@5 32.6 -> 20.0 on
+    average over four seeds. `fixed` always holds k at 0, `refine` always refines it (COLMAP's
+    behaviour).
+    """
+    from .colmap import outer_fraction
+
+    bars = {"mapping": cfg.camera.distortion_min_outer_mapping, "refinement": cfg.camera.distortion_min_outer}
+    if stage not in bars:
+        raise ValueError(f"stage={stage!r} is not mapping or refinement")
+    frac = outer_fraction(observations)
+    mode = distortion_mode(cfg)
+    if mode == "auto":
+        refined = not quantized or (frac is not None and frac >= float(bars[stage]))
+    else:
+        refined = mode == "refine"
+    return {"refined": bool(refined), "outer_fraction": None if frac is None else round(frac, 4)}
+
+
+def focal_warnings(rec, plausible_ratio) -> list[str]:
+    """Cameras whose refined focal length is implausible for their image size.
+
+    A focal below `plausible_ratio[0] * max(W, H)` (a field of view wider than ~127 deg for 0.25) or
+    above `plausible_ratio[1] * max(W, H)` (narrower than ~10 deg for 6) usually means the model
+    collapsed (e.g. matches on a uniform background) or ran away (a weakly constrained camera).
+    """
+    from .colmap import camera_from_colmap
+
+    lo, hi = (float(v) for v in plausible_ratio)
+    out = []
+    for cid, c in sorted(rec.cameras.items()):
+        cam = camera_from_colmap(c)
+        ratio = float(cam.focal.max()) / max(cam.width, cam.height)
+        if not lo <= ratio <= hi:
+            out.append(f"camera {cid} ({cam.width}x{cam.height}): refined focal {float(cam.focal.max()):.1f} px "
+                       f"is {ratio:.2f} x the longest image side, outside camera.plausible_focal_ratio="
+                       f"[{lo}, {hi}]; the model is likely wrong")
+    return out
