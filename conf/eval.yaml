@@ -12,6 +12,7 @@ defaults:
 
 task: sfm                # sfm: the SfM benchmark; tracks: a refiner on real ground-truth tracks and synthetic track bags
 output: outputs/eval/${dataset.name}   # report folder (in a multirun: each job's own folder)
+report: true                    # <output>/report.html (each run also writes its own; report=false: none)
 
 benchmark:
   runs_dir: outputs/eval/runs   # SfM runs, shared by reports and sweep jobs: <dataset>/<scene>/<bag>/<method>-<key>/

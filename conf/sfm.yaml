@@ -11,6 +11,7 @@ output: outputs/sfm     # run folder: cache/, database.db, coarse/, refined_iter
 match_cache: null       # match cache folder (null: <output>/cache); runs on the same images may share one, one process at a time
 seed: 0
 num_threads: -1         # COLMAP threads (-1: all cores)
+report: true            # <output>/report.html: the model in 3D, images, stages, refinement, example tracks
 verbose: false          # COLMAP's own log
 
 quantization:

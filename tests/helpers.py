@@ -13,3 +13,36 @@ def sfm_config(**overrides):
     overrides.setdefault("num_threads", 1)
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         return compose(config_name="sfm", overrides=[f"{k}={v}" for k, v in overrides.items()])
+
+
+def chromium():
+    """The Chromium executable, or None (`.ci/run` installs the Debian package)."""
+    import shutil
+
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        path = shutil.which(name)
+        if path:
+            return path
+    return None
+
+
+def open_in_browser(page, screenshot=None, size=(1280, 2400)):
+    """What headless Chromium makes of an HTML page written by `dfsfm.sfm.html.Page`: its
+    `rendered_state` (plots, plots drawn, WebGL scenes, JavaScript errors); with `screenshot`, a PNG
+    of the page is saved there. Skips the test where Chromium is not installed."""
+    import subprocess
+
+    import pytest
+
+    from dfsfm.sfm.html import rendered_state
+
+    exe = chromium()
+    if exe is None:
+        pytest.skip("Chromium is not installed (apt install chromium)")
+    common = [exe, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars", "--virtual-time-budget=20000"]
+    url = Path(page).resolve().as_uri()
+    dom = subprocess.run(common + ["--dump-dom", url], capture_output=True, text=True, timeout=300).stdout
+    if screenshot is not None:
+        subprocess.run(common + [f"--window-size={size[0]},{size[1]}", f"--screenshot={screenshot}", url],
+                       capture_output=True, timeout=300, check=True)
+    return rendered_state(dom)

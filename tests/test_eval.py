@@ -67,6 +67,20 @@ def test_evaluate_tiny_synthetic(tiny):
     assert json.loads((report / "results.json").read_text())["summary"]["dfsfm"]["units"] == 1
 
 
+def test_the_benchmark_report_renders_in_a_browser(tiny):
+    import helpers
+
+    base, _, results = tiny
+    page = base / "report" / "report.html"
+    assert results["files"]["report.html"] == str(page)
+    state = helpers.open_in_browser(page)
+    assert state["errors"] == [] and state["plots"] == state["rendered"] == 2  # AUC vs threshold, vs iteration
+    html = page.read_text()
+    run_report = Path(results["units"][0]["run_dir"]) / "report.html"
+    assert run_report.is_file() and 'href="../runs/' in html and ">run report</a>" in html
+    assert "Per refinement iteration" in html and "textured" in html
+
+
 def test_rerun_reuses_finished_runs_and_config_changes_rerun(tiny, tmp_path):
     base, overrides, first = tiny
     again = evaluate(eval_config(overrides + [f"output={tmp_path}/r2"]), progress=False)

@@ -129,6 +129,8 @@ def test_a_failed_refinement_keeps_the_coarse_model_and_says_where(scene, refere
         run_sfm(config(scene, out, **{"refine.max_error": 1e-4}), progress=False)
     assert "the coarse model (5 images" in str(err.value) and str(out / "coarse") in str(err.value)
     assert_same_model(out / "coarse", reference[1] / "coarse")
+    assert (out / "report.html").is_file()  # the report shows the coarse model and the error
+    assert "refinement failed" in (out / "report.html").read_text()
 
 
 # ---- two runs, one folder ------------------------------------------------------------------------------

@@ -50,7 +50,7 @@ CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 # Keys of the eval config that are not options of an SfM run, or do not change its result (left
 # out of the run's cache key).
 EVAL_ONLY_KEYS = ("dataset", "methods", "benchmark", "output", "images", "demo", "verbose", "num_threads",
-                  "task", "tracks", "match_cache")
+                  "task", "tracks", "match_cache", "report")
 KEY_VERSION = 3  # bump when the way a run is made changes without a config change
 
 
@@ -298,7 +298,8 @@ def evaluate(cfg: DictConfig, progress: bool = True) -> dict:
         "methods": {k: list(v or []) for k, v in OmegaConf.to_container(methods, resolve=True).items()},
         "auc_thresholds": auc_thresholds, "units": rows, "summary": summary, "report_dir": str(report_dir),
     }
-    results["files"] = write_report(results, report_dir, plots=bool(bench.get("plots", True)))
+    results["files"] = write_report(results, report_dir, plots=bool(bench.get("plots", True)),
+                                    html=bool(cfg.get("report", True)))
     return results
 
 

@@ -100,6 +100,11 @@ def iteration_table(results: dict) -> list[list[str]]:
     return table
 
 
+def units_in_order(results: dict) -> list[dict]:
+    """The runs by scene, then in the order of the methods."""
+    return sorted(results["units"], key=lambda r: (r["id"], list(results["summary"]).index(r["method"])))
+
+
 def per_unit_table(results: dict) -> list[list[str]]:
     rows = results["units"]
     if not rows:
@@ -108,7 +113,7 @@ def per_unit_table(results: dict) -> list[list[str]]:
     header = (["scene", "method", "reg."] + [f"AUC@{float(t):g}°" for t in aucs]
               + ["focal err. %", "points", "time s", "status"])
     table = [header]
-    for r in sorted(rows, key=lambda r: (r["id"], list(results["summary"]).index(r["method"]))):
+    for r in units_in_order(results):
         table.append([r["id"], r["method"], f"{r['registered']}/{r['images']}"]
                      + [f"{r['auc'][t]:.1f}" for t in aucs]
                      + [_pct(r.get("focal_error_pct")), str(r["points"]), f"{r['seconds_total']:.1f}",
@@ -231,8 +236,9 @@ def plot_auc_vs_iteration(results: dict, path: Path) -> bool:
     return True
 
 
-def write_report(results: dict, folder: Path, plots: bool = True) -> dict[str, str]:
-    """Write summary.md, summary.csv, per_scene.csv, results.json (+ the plot) into `folder`."""
+def write_report(results: dict, folder: Path, plots: bool = True, html: bool = True) -> dict[str, str]:
+    """Write summary.md, summary.csv, per_scene.csv, results.json (+ the plots, and with `html`
+    report.html) into `folder`."""
     folder = Path(folder)
     files = {}
     summ, units = summary_table(results), per_unit_table(results)
@@ -248,6 +254,8 @@ def write_report(results: dict, folder: Path, plots: bool = True) -> dict[str, s
         files["auc_vs_threshold.png"] = str(folder / "auc_vs_threshold.png")
     if plots and plot_auc_vs_iteration(results, folder / "auc_vs_iteration.png"):
         files["auc_vs_iteration.png"] = str(folder / "auc_vs_iteration.png")
+    if html:
+        files["report.html"] = str(write_html_report(results, folder))
     files["results.json"] = str(folder / "results.json")
     _atomic_text(folder / "results.json", json.dumps({**results, "files": files}, indent=2))
     return files
@@ -262,6 +270,52 @@ def print_results(results: dict) -> None:
         print()
     print(markdown(per_unit_table(results)))
     print(f"\nreport: {results['report_dir']} (summary.md, summary.csv, per_scene.csv, "
-          + "".join(f"{f}, " for f in ("auc_vs_threshold.png", "auc_vs_iteration.png")
+          + "".join(f"{f}, " for f in ("report.html", "auc_vs_threshold.png", "auc_vs_iteration.png")
                     if f in results.get("files", {}))
           + "scenes/, results.json)")
+
+
+def write_html_report(results: dict, folder: Path) -> Path:
+    """`folder/report.html`: the summary, per-iteration and per-scene tables, AUC vs threshold and AUC
+    vs refinement iteration as interactive plots, and a link to each run's own report."""
+    import plotly.graph_objects as go
+
+    from ..geometry.pose_errors import pose_auc
+    from ..sfm.html import Page, link
+
+    folder = Path(folder)
+    page = Page(f"dfsfm benchmark: {results['dataset']}")
+    summ = summary_table(results)
+    page.heading("Summary")
+    page.table(summ[0], summ[1:])
+    ts = np.linspace(1.0, 20.0, 39)
+    fig = go.Figure()
+    for m in results["summary"]:
+        curves = [list(pose_auc(np.array([np.inf if x is None else x for x in r["pair_errors_deg"]], np.float64),
+                                tuple(ts)).values()) for r in results["units"] if r["method"] == m]
+        if curves:
+            fig.add_scatter(x=ts, y=np.mean(curves, axis=0), mode="lines+markers", name=m)
+    fig.update_layout(title="mean pose AUC vs threshold", xaxis_title="threshold (degrees)",
+                      yaxis_title="pose AUC (%)", yaxis_range=[0, 100], height=380, margin=dict(t=40, b=40))
+    page.figure(fig)
+    it = iteration_table(results)
+    series = {m: s["auc_per_iteration"] for m, s in results["summary"].items() if "auc_per_iteration" in s}
+    if it and series:
+        page.heading("Per refinement iteration (0: coarse)")
+        page.table(it[0], it[1:])
+        fig = go.Figure()
+        for m, per in series.items():
+            for t in per[0]:
+                fig.add_scatter(x=list(range(len(per))), y=[p[t] for p in per], mode="lines+markers",
+                                name=f"{m} AUC@{float(t):g}°")
+        fig.update_layout(title="mean pose AUC per refinement iteration", xaxis_title="iteration (0: coarse)",
+                          yaxis_title="pose AUC (%)", yaxis_range=[0, 100], height=380, margin=dict(t=40, b=40))
+        page.figure(fig)
+    units = per_unit_table(results)
+    page.heading("Per scene")
+    rows = []
+    for row, unit in zip(units[1:], units_in_order(results)):
+        run = Path(unit["run_dir"]) / "report.html"
+        rows.append(row + [link(os.path.relpath(run, folder), "run report") if run.is_file() else ""])
+    page.table(units[0] + ["run"], rows, left=2)
+    return page.write(folder / "report.html")

@@ -13,6 +13,7 @@ coarse.ply             its points
 refined_iter<k>/       the model after refinement iteration k
 refined/, refined.ply  the final refined model and its points
 summary.json           counts, errors, time and peak memory per stage and per refinement iteration
+report.html            the run in one page: 3D model per iteration, images, stages, example tracks
 config.yaml, sfm.log   the run's configuration and log
 previous/              the results of the run before this one, moved aside when this one started
 ```
@@ -443,7 +444,7 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
         lock.release()
 
 
-RESULTS = ("summary.json", "config.yaml", "sfm.log", "database.db", "coarse", "coarse_models", "coarse.ply",
+RESULTS = ("summary.json", "report.html", "config.yaml", "sfm.log", "database.db", "coarse", "coarse_models", "coarse.ply",
            "refined", "refined.ply")
 
 
@@ -468,7 +469,7 @@ def set_aside_previous(out: Path, keep=()) -> Path | None:
 
 def _run_sfm(cfg: DictConfig, out: Path, known_poses: bool, progress: bool) -> dict:
     from . import colmap
-    from .refinement import RefinementError, RefineSettings, load_configured_refiner, run_refinement
+    from .refinement import FeatureMemo, RefinementError, RefineSettings, load_configured_refiner, run_refinement
     from .report import gt_comparison
 
     stages = StageLog()
@@ -510,6 +511,7 @@ def _run_sfm(cfg: DictConfig, out: Path, known_poses: bool, progress: bool) -> d
     distortion = summary["cameras"].setdefault("distortion", {"mode": distortion_mode(cfg)})
     distortion["refinement"] = distortion_choice(cfg, colmap.model_observations(coarse))
     final = coarse
+    memo = FeatureMemo(settings.feature_memory_mb << 20)  # the refiner's features of the images, once per run
     if settings.iterations:
         rec = colmap.read_reconstruction(out / "coarse")
         try:
@@ -517,17 +519,16 @@ def _run_sfm(cfg: DictConfig, out: Path, known_poses: bool, progress: bool) -> d
                                      fix_poses=known_poses, fix_intrinsics=bool(cfg.camera.known_intrinsics),
                                      refine_distortion=distortion["refinement"]["refined"],
                                      seed=int(cfg.seed), num_threads=int(cfg.num_threads), progress=progress,
-                                     turns=turns)
+                                     turns=turns, feature_memo=memo)
         except (RefinementError, RuntimeError, ValueError, MemoryError) as e:
             stats = summary["coarse"]
             what = str(e) if isinstance(e, RefinementError) else f"{type(e).__name__}: {e}"
-            why = (f"refinement failed: {what} (refine.max_error={settings.max_error}, "
-                   f"refine.ckpt={cfg.refine.ckpt})")
+            why = f"refinement failed: {what}" + (f" (refine.ckpt={cfg.refine.ckpt})" if cfg.refine.ckpt else "")
             log.debug("refinement traceback", exc_info=True)
             registered = {coarse.images[i].name for i in coarse.reg_image_ids()}
-            _atomic_write_json(out / "summary.json", {
-                **summary, "error": why, "final_model": "coarse",
-                "unregistered": [n for n in images.names if n not in registered]})
+            summary.update({"error": why, "final_model": "coarse",
+                            "unregistered": [n for n in images.names if n not in registered]})
+            _finish(cfg, out, summary, images)
             raise SfMError(f"{why}; the coarse model ({stats['registered_images']} images, {stats['points']} "
                            f"points) is in {out / 'coarse'}") from e
         for h in history:
@@ -548,8 +549,25 @@ def _run_sfm(cfg: DictConfig, out: Path, known_poses: bool, progress: bool) -> d
     gt = summary["refinement"][-1].get("ground_truth") if settings.iterations else summary.get("ground_truth_coarse")
     if gt is not None:
         summary["ground_truth"] = gt
-    _atomic_write_json(out / "summary.json", summary)
+    _finish(cfg, out, summary, images, net, settings, memo)
     return summary
+
+
+def _finish(cfg: DictConfig, out: Path, summary: dict, images: ImageSet, net=None, settings=None,
+            feature_memo=None) -> None:
+    """`report.html` (with `report=true`) and then summary.json, which says where the report is."""
+    if cfg.get("report", True):
+        from .run_report import write_run_report
+
+        try:
+            summary["report"] = write_run_report(out, summary, images.load, net,
+                                                 max_edge=settings.max_edge if settings else 1024,
+                                                 device=settings.device if settings else "cpu", seed=int(cfg.seed),
+                                                 feature_memo=feature_memo)
+        except Exception as e:  # noqa: BLE001 - the run's results stand without their report
+            log.warning("report.html was not written: %s: %s", type(e).__name__, e)
+            log.debug("report traceback", exc_info=True)
+    _atomic_write_json(out / "summary.json", summary)
 
 
 def read_input_model(cfg: DictConfig, images: ImageSet):

@@ -284,6 +284,38 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
     return refined, variance
 
 
+SHIFT_BINS_PX = np.arange(0.0, 8.01, 0.25)  # the histogram of keypoint shifts in summary.json
+
+
+@torch.inference_mode()
+def track_heatmaps(net, load_image, names: list[str], locations: np.ndarray, max_edge: int = 1024,
+                   device: str = "cpu", feature_memo: "FeatureMemo | None" = None) -> tuple[np.ndarray, np.ndarray]:
+    """The learned refiner's heatmaps of one track, its first view the reference: `(V, p, p)`
+    (reference: zeros) over the feature-map cells around each view's location, and each view's
+    feature-map / image scale `(V,)` (a cell is 1 / scale image pixels). Features come from
+    `feature_memo` when it holds them (the run's refinement filled it)."""
+    net = net.to(device)
+    p = net.p
+    patches, scales, scaled = [], [], []
+    for name, xy in zip(names, np.asarray(locations, np.float64)):
+        hit = feature_memo.get(name) if feature_memo is not None else None
+        if hit is not None:
+            feats, s = hit
+        else:
+            x, s = _to_tensor(load_image(name), max_edge, device)
+            feats = net.features(x)
+        loc = (xy + 0.5) * s - 0.5
+        patches.append(extract_patches(feats, torch.zeros(1, 1, dtype=torch.long, device=device),
+                                       torch.as_tensor(loc[None, None], dtype=torch.float32, device=device), p)[0, 0])
+        scales.append(s)
+        scaled.append(loc)
+    V = len(names)
+    out = net.match(torch.stack(patches)[None], torch.as_tensor(np.array(scaled)[None], dtype=torch.float32,
+                                                                 device=device),
+                    torch.ones(1, V, dtype=torch.bool, device=device))
+    return out.heatmaps[0].float().cpu().numpy(), np.array(scales)
+
+
 def resolve_device(name: str) -> str:
     if name == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
@@ -365,7 +397,7 @@ def set_search(net, search, option: str) -> None:
 def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_dir, stages,
                    fix_poses: bool = False, fix_intrinsics: bool = False, seed: int = 0,
                    num_threads: int = -1, progress: bool = True, turns: dict[str, int] | None = None,
-                   refine_distortion: bool = True) -> list[dict]:
+                   refine_distortion: bool = True, feature_memo: "FeatureMemo | None" = None) -> list[dict]:
     """Refine reconstruction `rec` in place; writes `out_dir/refined_iter<k>/` after each iteration
     and returns per-iteration statistics. `db_path` (or None) gives TA its correspondence graph;
     `turns` the quarter turns that make images upright (see `refine_observations`);
@@ -375,7 +407,8 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
 
     names = {int(i): rec.images[i].name for i in rec.images}
     history = []
-    memo = FeatureMemo(settings.feature_memory_mb << 20)  # the images' features, once per run
+    # the images' features, once per run (and for the run's report)
+    memo = FeatureMemo(settings.feature_memory_mb << 20) if feature_memo is None else feature_memo
     if not refine_distortion and not fix_intrinsics:
         colmap.zero_distortion(rec)
 
@@ -402,10 +435,13 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
                                             settings.batch_tracks, progress, turns, feature_memo=memo)
                 colmap.set_keypoints(rec, obs.image_id, obs.point2D_idx, xy)
                 shift = np.linalg.norm(xy - obs.xy, axis=1)
+                counts, edges = np.histogram(shift, bins=SHIFT_BINS_PX)
                 stat.update({"tracks": int(len(starts) - 1), "segments": int(len(segments.obs)),
                              "refined_observations": int(len(obs)),
                              "median_keypoint_shift_px": float(np.median(shift)),
-                             "mean_keypoint_shift_px": float(shift.mean())})
+                             "mean_keypoint_shift_px": float(shift.mean()),
+                             "shift_histogram": {"edges": edges.round(3).tolist(), "counts": counts.tolist(),
+                                                 "beyond": int((shift > edges[-1]).sum())}})
             stat["before_ba"] = colmap.reconstruction_stats(rec)
             added = removed = 0
             with colmap.TopologyAdjuster(rec, db_path if settings.topology else None) as ta:

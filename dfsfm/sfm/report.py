@@ -97,5 +97,6 @@ def print_summary(summary: dict, cfg=None) -> None:
     if summary.get("ground_truth"):
         lines += _gt_lines(summary["ground_truth"], "vs GT" if not summary.get("refinement") else "GT, final")
     final = summary.get("final_model", "coarse")
-    lines.append(f"output      {summary['output']}/{final} (COLMAP), {final}.ply, summary.json")
+    lines.append(f"output      {summary['output']}/{final} (COLMAP), {final}.ply, summary.json"
+                 + (", report.html" if summary.get("report") else ""))
     print("\n".join(lines))
