@@ -87,10 +87,14 @@ class Page:
         self.parts.append(f"<table>{head}{body}</table>")
 
     def figure(self, fig) -> None:
-        """A plotly figure (its data embedded; the library once per page)."""
+        """A plotly figure, or a plain figure dict (written without plotly's validation), its data
+        embedded; the library once per page."""
+        import plotly.io as pio
+
         self._figures += 1
-        self.parts.append(fig.to_html(full_html=False, include_plotlyjs=False, div_id=f"fig{self._figures}",
-                                      config={"displaylogo": False, "responsive": True}))
+        self.parts.append(pio.to_html(fig, full_html=False, include_plotlyjs=False, div_id=f"fig{self._figures}",
+                                      config={"displaylogo": False, "responsive": True},
+                                      validate=not isinstance(fig, dict)))
 
     def write(self, path: str | Path) -> Path:
         from plotly.offline import get_plotlyjs

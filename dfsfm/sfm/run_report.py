@@ -166,33 +166,42 @@ def _auc(gt, k):
 
 
 # ---- 3D view -------------------------------------------------------------------------------------------
-def scene_figure(models: list[tuple[str, Model]], seed: int = 0):
-    """Points in their colours and every registered camera as a frustum, one pair of traces per
-    model; buttons switch between them (the last one shown)."""
-    import plotly.graph_objects as go
-
-    fig = go.Figure()
+def scene_figure(models: list[tuple[str, Model]], seed: int = 0) -> dict:
+    """Points in their colours and every registered camera as a frustum, one triple of traces
+    (points, frustums, centres) per model; buttons switch between them (the last one shown). A plain
+    plotly figure dict: per-point colours are too many for plotly's validation to be quick."""
     rng = np.random.default_rng(seed)
+    data = []
     for k, (name, model) in enumerate(models):
         xyz, rgb = _points(model, rng)
         visible = k == len(models) - 1
-        fig.add_trace(go.Scatter3d(x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2], mode="markers", name=f"{name} points",
-                                   marker=dict(size=2, color=[f"rgb({r},{g},{b})" for r, g, b in rgb]),
-                                   visible=visible, hoverinfo="skip"))
+        colours = [f"rgb({r},{g},{b})" for r, g, b in rgb.tolist()]
         lines, centres, labels = _frustums(model, xyz)
-        fig.add_trace(go.Scatter3d(x=lines[:, 0], y=lines[:, 1], z=lines[:, 2], mode="lines", name=f"{name} cameras",
-                                   line=dict(color="#d62728", width=2), visible=visible, hoverinfo="skip"))
-        fig.add_trace(go.Scatter3d(x=centres[:, 0], y=centres[:, 1], z=centres[:, 2], mode="markers", text=labels,
-                                   name=f"{name} images", marker=dict(size=3, color="#d62728"), visible=visible,
-                                   hoverinfo="text"))
-    buttons = [dict(label=name, method="update",
-                    args=[{"visible": [j // 3 == k for j in range(3 * len(models))]}])
+        data += [
+            {"type": "scatter3d", "mode": "markers", "name": f"{name} points", "visible": visible, "hoverinfo": "skip",
+             "x": _round(xyz[:, 0]), "y": _round(xyz[:, 1]), "z": _round(xyz[:, 2]),
+             "marker": {"size": 2, "color": colours}},
+            {"type": "scatter3d", "mode": "lines", "name": f"{name} cameras", "visible": visible, "hoverinfo": "skip",
+             "x": _round(lines[:, 0]), "y": _round(lines[:, 1]), "z": _round(lines[:, 2]),
+             "line": {"color": "#d62728", "width": 2}},
+            {"type": "scatter3d", "mode": "markers", "name": f"{name} images", "visible": visible, "hoverinfo": "text",
+             "x": _round(centres[:, 0]), "y": _round(centres[:, 1]), "z": _round(centres[:, 2]), "text": labels,
+             "marker": {"size": 3, "color": "#d62728"}},
+        ]
+    buttons = [{"label": name, "method": "update",
+                "args": [{"visible": [j // 3 == k for j in range(3 * len(models))]}]}
                for k, (name, _) in enumerate(models)]
-    fig.update_layout(height=620, margin=dict(l=0, r=0, t=30, b=0), showlegend=False,
-                      scene=dict(aspectmode="data", xaxis_visible=False, yaxis_visible=False, zaxis_visible=False),
-                      updatemenus=[dict(type="buttons", direction="right", x=0, y=1.06, xanchor="left",
-                                        active=len(models) - 1, buttons=buttons)])
-    return fig
+    layout = {"height": 620, "margin": {"l": 0, "r": 0, "t": 30, "b": 0}, "showlegend": False,
+              "scene": {"aspectmode": "data", "xaxis": {"visible": False}, "yaxis": {"visible": False},
+                        "zaxis": {"visible": False}},
+              "updatemenus": [{"type": "buttons", "direction": "right", "x": 0, "y": 1.06, "xanchor": "left",
+                               "active": len(models) - 1, "buttons": buttons}]}
+    return {"data": data, "layout": layout}
+
+
+def _round(values: np.ndarray) -> list:
+    """Coordinates for the page: 5 significant digits, NaN (a break between lines) as null."""
+    return [None if not np.isfinite(v) else float(f"{v:.5g}") for v in values.tolist()]
 
 
 def _points(model: Model, rng) -> tuple[np.ndarray, np.ndarray]:
