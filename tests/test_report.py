@@ -39,6 +39,17 @@ def test_the_run_report_renders_in_a_browser(run, tmp_path):
     assert html.count("<script>") >= 2 and "<script src" not in html  # plotly embedded: no network
 
 
+def test_refinement_time_is_split_into_its_parts(run):
+    summary, out = run
+    first, second = summary["refinement"]
+    for h in (first, second):
+        part = h["seconds_by_part"]
+        assert set(part) >= {"refiner", "bundle_adjustment", "topology_adjustment"}
+        assert all(v >= 0 for v in part.values()) and sum(part.values()) <= h["seconds"] + 1e-6
+    assert first["seconds_by_part"]["features"] > 0 and "features" not in second["seconds_by_part"]  # reused
+    assert "BA s" in (out / "report.html").read_text()
+
+
 def test_example_tracks_show_coarse_and_refined_locations(run):
     from dfsfm.data.colmap_model import read_model
     from dfsfm.sfm.run_report import pick_tracks

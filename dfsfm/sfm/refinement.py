@@ -18,6 +18,8 @@ Each iteration:
 from __future__ import annotations
 
 import logging
+import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -167,7 +169,8 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
                         locations: np.ndarray, segments: Segments, device="cpu", max_edge: int = 1024,
                         chunk_observations: int = 16384, batch_tracks: int = 512,
                         progress: bool = True, turns: dict[str, int] | None = None,
-                        feature_memo: FeatureMemo | None = None) -> tuple[np.ndarray, np.ndarray]:
+                        feature_memo: FeatureMemo | None = None,
+                        timings: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Refined locations `(N, 2)` and variances `(N,)` (px^2; 0 for references) of the observations
     `(image_id (N,), locations (N, 2))` in original-image pixels. Features are computed at most at
     `max_edge` pixels; images are processed per chunk of at most `chunk_observations` observations.
@@ -194,7 +197,7 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
                 locations[sel] = rotate_points(locations[sel], turn_of[name], (w, h))
         refined, variance = refine_observations(net, load_image, image_names, image_id, locations, segments,
                                                 device, max_edge, chunk_observations, batch_tracks, progress,
-                                                feature_memo=feature_memo)
+                                                feature_memo=feature_memo, timings=timings)
         for iid, size in sizes.items():
             sel = image_id == iid
             refined[sel] = unrotate_points(refined[sel], turn_of[image_names[iid]], size)
@@ -220,8 +223,11 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
             if hit is not None:
                 feats, s = hit
             else:
+                t0 = time.perf_counter()
                 x, s = _to_tensor(load_image(name), max_edge, device)
                 feats = feature_memo.put(name, net.features(x), s)
+                if timings is not None:
+                    timings["features"] = timings.get("features", 0.0) + time.perf_counter() - t0
             sel = np.flatnonzero(slot_img == iid)
             loc = (locations[slot_obs[sel]] + 0.5) * s - 0.5
             loc_scaled[sel], slot_scale[sel] = loc, s
@@ -412,10 +418,21 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
     if not refine_distortion and not fix_intrinsics:
         colmap.zero_distortion(rec)
 
+    split: dict[str, float] = {}  # seconds of the iteration's parts
+
+    @contextmanager
+    def timed(part):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            split[part] = split.get(part, 0.0) + time.perf_counter() - t0
+
     def bundle_adjust():
-        colmap.bundle_adjust(rec, refine_poses=not fix_poses, refine_intrinsics=not fix_intrinsics,
-                             max_iterations=settings.ba_max_iterations, num_threads=num_threads,
-                             refine_distortion=refine_distortion)
+        with timed("bundle_adjustment"):
+            colmap.bundle_adjust(rec, refine_poses=not fix_poses, refine_intrinsics=not fix_intrinsics,
+                                 max_iterations=settings.ba_max_iterations, num_threads=num_threads,
+                                 refine_distortion=refine_distortion)
 
     for it in range(settings.iterations):
         with stages.stage(f"refine_iter{it}"):
@@ -430,9 +447,12 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
                 refs = select_references(obs.depth / obs.focal, starts, settings.reference,
                                          np.random.default_rng([seed, it]))
                 segments = build_segments(starts, refs, settings.max_views)
-                xy, _ = refine_observations(net, load_image, names, obs.image_id, inp, segments,
-                                            settings.device, settings.max_edge, settings.chunk_observations,
-                                            settings.batch_tracks, progress, turns, feature_memo=memo)
+                with timed("refiner"):
+                    xy, _ = refine_observations(net, load_image, names, obs.image_id, inp, segments,
+                                                settings.device, settings.max_edge, settings.chunk_observations,
+                                                settings.batch_tracks, progress, turns, feature_memo=memo,
+                                                timings=split)
+                split["refiner"] -= split.get("features", 0.0)  # the network's matching, features apart
                 colmap.set_keypoints(rec, obs.image_id, obs.point2D_idx, xy)
                 shift = np.linalg.norm(xy - obs.xy, axis=1)
                 counts, edges = np.histogram(shift, bins=SHIFT_BINS_PX)
@@ -447,15 +467,18 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
             with colmap.TopologyAdjuster(rec, db_path if settings.topology else None) as ta:
                 for _ in range(settings.ba_ta_rounds):
                     bundle_adjust()
-                    if settings.topology:
-                        added += ta.complete_and_merge(settings.max_error)
-                    removed += ta.filter(settings.max_error, settings.min_tri_angle)
+                    with timed("topology_adjustment"):
+                        if settings.topology:
+                            added += ta.complete_and_merge(settings.max_error)
+                        removed += ta.filter(settings.max_error, settings.min_tri_angle)
             bundle_adjust()
             if rec.num_points3D() == 0:
                 raise RefinementError(f"refinement iteration {it} left no 3D point within "
                                       f"refine.max_error={settings.max_error} px")
             stat.update({"ta_added_observations": int(added), "filtered_observations": int(removed),
-                         **colmap.reconstruction_stats(rec)})
+                         **colmap.reconstruction_stats(rec),
+                         "seconds_by_part": {k: round(v, 3) for k, v in split.items()}})
+            split.clear()
             colmap.replace_model(rec, out_dir / f"refined_iter{it}")
         stat.update(stages.stages[f"refine_iter{it}"])
         stat["seconds_per_1000_tracks"] = (stat["seconds"] / max(stat.get("tracks", rec.num_points3D()), 1) * 1000)

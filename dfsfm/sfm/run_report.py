@@ -120,7 +120,7 @@ def _refinement(page: Page, s: dict) -> None:
 
     page.heading("Refinement")
     header = ["iteration", "points", "observations", "track length", "reprojection error (px)",
-              "median shift (px)", "added by TA", "filtered", "seconds"]
+              "median shift (px)", "added by TA", "filtered", "seconds", "features s", "refiner s", "BA s", "TA s"]
     gt = [h.get("ground_truth") for h in history]
     if any(gt):
         header += ["AUC@1°", "AUC@3°", "AUC@5°"]
@@ -129,6 +129,8 @@ def _refinement(page: Page, s: dict) -> None:
         row = [h["iteration"], h["points"], h["observations"], h["mean_track_length"], h["mean_reprojection_error"],
                h.get("median_keypoint_shift_px"), h.get("ta_added_observations"), h.get("filtered_observations"),
                h.get("seconds")]
+        part = h.get("seconds_by_part") or {}
+        row += [part.get(k) for k in ("features", "refiner", "bundle_adjustment", "topology_adjustment")]
         if any(gt):
             row += [_auc(g, k) for k in (1, 3, 5)]
         rows.append(row)
