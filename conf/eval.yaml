@@ -10,7 +10,7 @@ defaults:
   - _self_
   - optional experiment: null   # conf/experiment/ (e.g. experiment=ablation_quantization)
 
-task: sfm                # sfm: the SfM benchmark; tracks: a refiner on real ground-truth tracks and synthetic track bags
+task: sfm                # sfm: the SfM benchmark; tracks: a refiner on real ground-truth tracks and synthetic track bags; perf: timings
 output: outputs/eval/${dataset.name}   # report folder (in a multirun: each job's own folder)
 report: true                    # <output>/report.html (each run also writes its own; report=false: none)
 
@@ -30,6 +30,19 @@ hydra:
     subdir: ${hydra.job.num}
   job:
     chdir: false
+
+perf:                    # task=perf (dfsfm/eval/perf.py): dfsfm and COLMAP SIFT side by side, every run cold
+  output: null           # null: <output>/perf (perf.csv, perf.md, perf.json, perf.png, runs/)
+  cache_dir: outputs/perf_scenes   # the synthetic series, generated once
+  synthetic:             # the scaling series: one synthetic scene per view count
+    views: [10, 20, 40, 80]
+    pairs: [exhaustive, sequential]
+    options: {seed: 0, width: 640, height: 480, orbit_arc_deg: 360.0, texture: textured}
+  scenes: []             # scene folders too, e.g. [../shared/data/lund_door, ../shared/data/mobilebrick]
+  repeats: 1             # runs per scene and method; the table gives medians
+  methods:               # name -> overrides; ratios are the first method's time over the last's
+    dfsfm: []
+    sift: [matcher=sift, refine.iterations=0]
 
 tracks:                  # task=tracks (dfsfm/eval/tracks.py)
   ckpt: null             # a checkpoint written by train.py (or exported); null: the shipped one
