@@ -13,6 +13,16 @@ import zipfile
 import numpy as np
 
 
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write `text` (UTF-8) to `path` through a temporary file beside it and a rename, so that the
+    path holds either the old content or the whole new one, never a part."""
+    path = os.fspath(path)
+    tmp = path + ".tmp"
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
 def file_sha1(path: str | os.PathLike) -> str:
     """SHA-1 hex digest of a file's bytes, read in 1 MiB blocks."""
     h = hashlib.sha1()

@@ -32,7 +32,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -40,7 +39,7 @@ import numpy as np
 import yaml
 from omegaconf import DictConfig, OmegaConf
 
-from ..data.files import file_sha1
+from ..data.files import atomic_write_text, file_sha1
 from ..sfm.pipeline import SfMError, run_sfm, validate_config
 from .datasets import DatasetError, EvalUnit, load_units, materialize
 
@@ -146,9 +145,7 @@ def run_unit(sfm_cfg: DictConfig, unit: EvalUnit, run_dir: Path, key: str, progr
         log.warning("%s: %s", unit.id, e)
         summ = run_dir / "summary.json"
         summary = json.loads(summ.read_text()) if summ.is_file() else None
-    tmp = record.with_name(record.name + ".tmp")
-    tmp.write_text(json.dumps({"key": key, "status": status, "error": error}, indent=2))
-    os.replace(tmp, record)
+    atomic_write_text(record, json.dumps({"key": key, "status": status, "error": error}, indent=2))
     return RunResult(run_dir, key, status, error, summary, False)
 
 

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
+from ..data.files import atomic_write_text
 from ..sfm.options import SfMError
 from ..sfm.pipeline import run_sfm, validate_config
 from .benchmark import EvalError, method_config
@@ -259,9 +260,7 @@ def write_perf(result: dict, folder: Path) -> dict:
                    + [r["stages"].get(s) for s in stage_names] + [r["refinement_parts"].get(p) for p in part_names])
     for name, text in (("perf.csv", buf.getvalue()), ("perf.md", perf_markdown(result, methods)),
                        ("perf.json", json.dumps({k: v for k, v in result.items() if k != "files"}, indent=2))):
-        tmp = folder / f"{name}.tmp"
-        tmp.write_text(text)
-        os.replace(tmp, folder / name)
+        atomic_write_text(folder / name, text)
         files[name] = str(folder / name)
     if _plot(result, methods, folder / "perf.png"):
         files["perf.png"] = str(folder / "perf.png")

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..data.files import atomic_write_text
+
 log = logging.getLogger("dfsfm")
 
 
@@ -126,12 +128,6 @@ def markdown(table: list[list[str]]) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" if i == 0 else "---:" for i in range(len(head))) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in body]
     return "\n".join(lines)
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _csv(table: list[list[str]]) -> str:
@@ -248,7 +244,7 @@ def write_report(results: dict, folder: Path, plots: bool = True, html: bool = T
         md += "\n## per refinement iteration (0: coarse)\n\n" + markdown(it) + "\n"
     md += "\n## per scene\n\n" + markdown(units) + "\n"
     for name, text in (("summary.md", md), ("summary.csv", _csv(summ)), ("per_scene.csv", per_unit_csv(results))):
-        _atomic_text(folder / name, text)
+        atomic_write_text(folder / name, text)
         files[name] = str(folder / name)
     if plots and plot_auc_vs_threshold(results, folder / "auc_vs_threshold.png"):
         files["auc_vs_threshold.png"] = str(folder / "auc_vs_threshold.png")
@@ -257,7 +253,7 @@ def write_report(results: dict, folder: Path, plots: bool = True, html: bool = T
     if html:
         files["report.html"] = str(write_html_report(results, folder))
     files["results.json"] = str(folder / "results.json")
-    _atomic_text(folder / "results.json", json.dumps({**results, "files": files}, indent=2))
+    atomic_write_text(folder / "results.json", json.dumps({**results, "files": files}, indent=2))
     return files
 
 

@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import base64
 import html
-import os
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from ..data.files import atomic_write_text
 
 _ERRORS = """<script>
 window.__errors = [];
@@ -105,9 +106,7 @@ class Page:
                f"<script>{get_plotlyjs()}</script></head><body>"
                f"<h1>{html.escape(self.title)}</h1>" + "\n".join(self.parts)
                + "<ul id='js-errors' class='warn'></ul>" + _CHECK + "</body></html>")
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(doc, encoding="utf-8")
-        os.replace(tmp, path)
+        atomic_write_text(path, doc)
         return path
 
 

@@ -38,7 +38,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from ..data.files import FolderLock, FolderLockedError, file_sha1
+from ..data.files import FolderLock, FolderLockedError, atomic_write_text, file_sha1
 from .cameras import (CAMERA_MODES, DISTORTION_MODES, build_cameras, distortion_choice, distortion_mode,
                       focal_warnings)
 from .inputs import ImageSet, resolve_inputs
@@ -104,9 +104,7 @@ def pixel_threshold(value, r: float, option: str) -> float:
 
 
 def _atomic_write_json(path: Path, data: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(data, indent=2))
 
 
 def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]], out: Path,
@@ -423,9 +421,7 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
     try:
         keep = [Path(str(v)).expanduser() for v in (cfg.refine.input_model, cfg.refine.database) if v is not None]
         previous = set_aside_previous(out, keep)
-        tmp = out / "config.yaml.tmp"
-        tmp.write_text(OmegaConf.to_yaml(cfg, resolve=False))
-        os.replace(tmp, out / "config.yaml")
+        atomic_write_text(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=False))
         handler = logging.FileHandler(out / "sfm.log", mode="w", encoding="utf-8")
         handler.setFormatter(logging.Formatter("[%(asctime)s][%(name)s][%(levelname)s] - %(message)s"))
         logging.getLogger().addHandler(handler)
