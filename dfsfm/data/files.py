@@ -125,6 +125,10 @@ class FolderLock:
             return {"unreadable": text[:80]}
 
     def acquire(self) -> "FolderLock":
+        """Take the lock (a no-op when this object holds it already, e.g. entering `with` after
+        an explicit `acquire`)."""
+        if self._fd is not None:
+            return self
         import fcntl
         import socket
         import sys

@@ -13,7 +13,6 @@ import csv
 import io
 import json
 import logging
-import os
 import platform
 import shutil
 import time
@@ -25,6 +24,7 @@ from omegaconf import DictConfig, OmegaConf
 from ..data.files import atomic_write_text
 from ..sfm.options import SfMError
 from ..sfm.pipeline import run_sfm, validate_config
+from ..sfm.stages import thread_count
 from .benchmark import EvalError, method_config
 
 log = logging.getLogger("dfsfm")
@@ -42,11 +42,7 @@ def machine() -> dict:
             cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), cpu)
     except OSError:
         pass
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:
-        cores = os.cpu_count()
-    return {"cpu": cpu, "cores": cores, "torch_threads": torch.get_num_threads(),
+    return {"cpu": cpu, "cores": thread_count(-1), "torch_threads": torch.get_num_threads(),
             "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
             "python": platform.python_version(), "torch": torch.__version__}
 

@@ -23,6 +23,7 @@ from ..data import colmap_model
 from ..data.colmap_model import (ImageRecord, Model, Point3D, camera_from_colmap_params, camera_to_colmap_params,
                                   from_colmap_xy, to_colmap_xy)
 from ..geometry import Camera, Pose
+from .options import error_line
 
 
 # ---- cameras and poses --------------------------------------------------------------------------
@@ -199,7 +200,7 @@ def verify_matches(db_path: str | Path, pairs: list[tuple[str, str]], ransac_max
         try:
             return pycolmap.estimate_two_view_geometry(cameras[i], points[i], cameras[j], points[j], matches, opts)
         except (RuntimeError, ValueError) as e:
-            return f"{type(e).__name__}: {str(e).strip().splitlines()[-1] if str(e).strip() else ''}"
+            return f"{type(e).__name__}: {error_line(e)}"
 
     failed = []
     with ThreadPoolExecutor(max(1, int(num_threads))) as pool:

@@ -19,3 +19,9 @@ def require(value, option: str, ok, what: str, number: bool = True) -> None:
 
 class SfMError(RuntimeError):
     """A run that cannot go on; the message says why and names the input or option."""
+
+
+def error_line(e: BaseException) -> str:
+    """The last line of an exception's message (OpenCV's and COLMAP's carry a trace above it)."""
+    text = str(e).strip()
+    return text.splitlines()[-1] if text else "(no message)"

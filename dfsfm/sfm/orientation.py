@@ -33,6 +33,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..data.images import resize_longest
+from .options import error_line
 
 log = logging.getLogger("dfsfm")
 
@@ -146,7 +147,7 @@ class _SparseXFeat:
             _, mask = cv2.findFundamentalMat(p0[i0.numpy()], p1[i1.numpy()], cv2.USAC_MAGSAC, ransac_px,
                                              0.999, 2000)
         except cv2.error as e:
-            log.debug("orientation: fundamental matrix failed (%s)", str(e).strip().splitlines()[-1])
+            log.debug("orientation: fundamental matrix failed (%s)", error_line(e))
             return 0
         return 0 if mask is None else int(mask.sum())
 

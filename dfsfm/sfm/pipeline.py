@@ -30,7 +30,7 @@ import logging
 import os
 import shutil
 import tempfile
-from contextlib import contextmanager
+from contextlib import nullcontext
 from pathlib import Path
 
 import numpy as np
@@ -42,7 +42,7 @@ from ..data.files import FolderLock, FolderLockedError, atomic_write_text, file_
 from .cameras import (CAMERA_MODES, DISTORTION_MODES, build_cameras, distortion_choice, distortion_mode,
                       focal_warnings)
 from .inputs import ImageSet, resolve_inputs
-from .options import SfMError, require
+from .options import SfMError, error_line, require
 from .stages import StageLog, fault_point, thread_count
 
 log = logging.getLogger("dfsfm")
@@ -191,7 +191,7 @@ def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]],
         cache_lock = FolderLock(cache_dir, "match cache").acquire() if cache_dir != out / "cache" else None
     except FolderLockedError as e:
         raise SfMError(str(e)) from e
-    with _released(cache_lock), MatchCache(cache_dir, matcher.config_key()) as cache:
+    with cache_lock or nullcontext(), MatchCache(cache_dir, matcher.config_key()) as cache:
         todo = [j for j in jobs if key(j) not in cache]
         if len(todo) < len(jobs):
             log.info("match cache: %d of %d pairs already matched", len(jobs) - len(todo), len(jobs))
@@ -215,16 +215,6 @@ def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]],
         forward = {p: found[(p, False)] for p in pairs}
         backward = {p: found[(p, True)] for p in pairs} if both_ways else {}
     return forward, backward, matcher
-
-
-@contextmanager
-def _released(lock):
-    """Release an acquired `FolderLock` (or nothing, for None) when the block ends."""
-    try:
-        yield
-    finally:
-        if lock is not None:
-            lock.release()
 
 
 def filter_matches(cfg: DictConfig, images: ImageSet, forward: dict, backward: dict):
@@ -351,7 +341,7 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
                         found = colmap.map_incremental(db_path, images.image_dir, models_dir / str(attempts),
                                                        opts, len(images.names), progress)
                     except RuntimeError as e:  # pycolmap on odd data: this attempt built nothing
-                        log.warning("mapping attempt %d failed: %s", attempts, str(e).strip().splitlines()[-1])
+                        log.warning("mapping attempt %d failed: %s", attempts, error_line(e))
                         found = {}
                     found = _without_degenerate(found, rejected)
                     if found and (not models or rank(found) < rank(models)):
@@ -365,7 +355,7 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
                                                cfg.seed, cfg.mapping.min_num_matches,
                                                refine_distortion=distortion["mapping"]["refined"])
                 except RuntimeError as e:
-                    log.warning("global mapping failed: %s", str(e).strip().splitlines()[-1])
+                    log.warning("global mapping failed: %s", error_line(e))
                     models = {}
                 models = _without_degenerate(models, rejected)
             else:  # known_poses: triangulate the verified matches with the scene's poses held fixed
@@ -418,7 +408,7 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
         lock = FolderLock(out, "output").acquire()
     except FolderLockedError as e:
         raise SfMError(str(e)) from e
-    try:
+    with lock:
         keep = [Path(str(v)).expanduser() for v in (cfg.refine.input_model, cfg.refine.database) if v is not None]
         previous = set_aside_previous(out, keep)
         atomic_write_text(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=False))
@@ -436,8 +426,6 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
         finally:
             logging.getLogger().removeHandler(handler)
             handler.close()
-    finally:
-        lock.release()
 
 
 RESULTS = ("summary.json", "report.html", "config.yaml", "sfm.log", "database.db", "coarse", "coarse_models", "coarse.ply",
