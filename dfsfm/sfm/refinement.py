@@ -154,6 +154,19 @@ class FeatureMemo:
                 self.bytes -= old.numel() * 2
         return half.float()
 
+    def features(self, net, load_image, name: str, max_edge: int, device, timings: dict | None = None):
+        """`(feature map, scale)` of image `name`: kept ones, else computed at most `max_edge` pixels
+        and kept when there is room; the seconds spent computing add to `timings["features"]`."""
+        hit = self.get(name)
+        if hit is not None:
+            return hit
+        t0 = time.perf_counter()
+        x, s = _to_tensor(load_image(name), max_edge, device)
+        feats = self.put(name, net.features(x), s)
+        if timings is not None:
+            timings["features"] = timings.get("features", 0.0) + time.perf_counter() - t0
+        return feats, s
+
 
 def _to_tensor(image: np.ndarray, max_edge: int, device) -> tuple[torch.Tensor, float]:
     h, w = image.shape[:2]
@@ -219,15 +232,7 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
         patches = None
         for iid in np.unique(slot_img):
             name = image_names[int(iid)]
-            hit = feature_memo.get(name)
-            if hit is not None:
-                feats, s = hit
-            else:
-                t0 = time.perf_counter()
-                x, s = _to_tensor(load_image(name), max_edge, device)
-                feats = feature_memo.put(name, net.features(x), s)
-                if timings is not None:
-                    timings["features"] = timings.get("features", 0.0) + time.perf_counter() - t0
+            feats, s = feature_memo.features(net, load_image, name, max_edge, device, timings)
             sel = np.flatnonzero(slot_img == iid)
             loc = (locations[slot_obs[sel]] + 0.5) * s - 0.5
             loc_scaled[sel], slot_scale[sel] = loc, s
@@ -302,14 +307,10 @@ def track_heatmaps(net, load_image, names: list[str], locations: np.ndarray, max
     `feature_memo` when it holds them (the run's refinement filled it)."""
     net = net.to(device)
     p = net.p
+    memo = FeatureMemo(0) if feature_memo is None else feature_memo  # none kept without one
     patches, scales, scaled = [], [], []
     for name, xy in zip(names, np.asarray(locations, np.float64)):
-        hit = feature_memo.get(name) if feature_memo is not None else None
-        if hit is not None:
-            feats, s = hit
-        else:
-            x, s = _to_tensor(load_image(name), max_edge, device)
-            feats = net.features(x)
+        feats, s = memo.features(net, load_image, name, max_edge, device)
         loc = (xy + 0.5) * s - 0.5
         patches.append(extract_patches(feats, torch.zeros(1, 1, dtype=torch.long, device=device),
                                        torch.as_tensor(loc[None, None], dtype=torch.float32, device=device), p)[0, 0])

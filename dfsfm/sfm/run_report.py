@@ -61,7 +61,7 @@ def _overview(page: Page, s: dict) -> None:
             ["points", final.get("points")], ["mean reprojection error (px)", final.get("mean_reprojection_error")]]
     gt = s.get("ground_truth")
     if gt:
-        rows += [[f"pose AUC@{k}°", v] for k, v in gt["auc"].items() if str(k) in ("1", "3", "5", "1.0", "3.0", "5.0")]
+        rows += [[f"pose AUC@{k}°", _auc(gt, k)] for k in (1, 3, 5)]
     page.table(["", ""], rows)
     if s.get("error"):
         page.text(f"error: {s['error']}", "warn")
