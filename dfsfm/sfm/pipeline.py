@@ -127,8 +127,7 @@ def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]],
 
     # Cache entries are keyed by image content too: a rerun on edited or different images with the
     # same names never reuses stale matches. A reverse matching is stored under its own key.
-    digest = {n: images.digests.get(n) or file_sha1(images.paths[n]) for n in {x for p in pairs for x in p}}
-    digest = {n: d[:16] for n, d in digest.items()}
+    digest = {n: (images.digests.get(n) or file_sha1(images.paths[n]))[:16] for n in {x for p in pairs for x in p}}
 
     def turn(name):  # quarter turns that bring `name` upright
         return orientation.rotations.get(name, 0) % 4 if orientation is not None else 0

@@ -80,7 +80,7 @@ def _overview(page: Page, s: dict) -> None:
 def _images(page: Page, s: dict, final: Model | None, load_image) -> None:
     page.heading("Images")
     turned = (s.get("orientation") or {}).get("turned_deg", {})
-    names = [n for n in _image_names(s, final)]
+    names = _image_names(s, final)
     by_name = {im.name: (iid, im) for iid, im in (final.images.items() if final else [])}
     rows = []
     for name in names:
