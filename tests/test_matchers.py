@@ -96,6 +96,45 @@ def test_match_batch_equals_single_matches(xfeat):
         np.testing.assert_allclose(got.scores, want.scores, atol=1e-4)
 
 
+def test_xfeat_feature_cache_extracts_each_image_once_with_the_same_matches():
+    a0, a1 = homography_pair(256, 320)
+    b0, b1 = homography_pair(256, 320, np.array([[1, 0, 3.0], [0, 1, -2.0], [0, 0, 1]]))
+    pairs = [(a0, a1), (a0, b1), (a1, b1), (b0, a0), (a0.copy(), a1)]
+    cached, plain = XFeatStarMatcher(resize_max=448, batch_size=2), XFeatStarMatcher(resize_max=448, feature_cache=0)
+    extracted = []
+    extract = cached._extract
+    cached._extract = lambda x: extracted.append(len(x)) or extract(x)
+    got = cached.match_batch(pairs)
+    want = [plain.match(*p) for p in pairs]
+    distinct = {im.tobytes() for pair in pairs for im in pair}  # a0.copy() (and b0 = a0) by content
+    assert len(distinct) == 3 and sum(extracted) == 3  # each distinct image once
+    assert len(cached._features) == 3 and len(plain._features) == 0
+    for g, w in zip(got, want):
+        assert len(g) == len(w) > 50
+        np.testing.assert_allclose(g.kpts0, w.kpts0, atol=1e-3)
+        np.testing.assert_allclose(g.kpts1, w.kpts1, atol=1e-3)
+        np.testing.assert_allclose(g.scores, w.scores, atol=1e-4)
+    small = XFeatStarMatcher(resize_max=448, feature_cache=2)
+    small.match_batch(pairs)
+    assert len(small._features) == 2
+    assert cached.config_key() == plain.config_key()  # the cache does not change the matches
+    with pytest.raises(ValueError, match="feature_cache"):
+        XFeatStarMatcher(feature_cache=-1)
+
+
+def test_mutual_nearest_equals_upstream_batch_match(xfeat):
+    import torch
+
+    from dfsfm.sfm.matchers.xfeat import mutual_nearest
+
+    g = torch.Generator().manual_seed(0)
+    d0, d1 = torch.randn(3, 500, 64, generator=g), torch.randn(3, 700, 64, generator=g)
+    d1[:, :300] = d0[:, :300] + 0.1 * torch.randn(3, 300, 64, generator=g)  # 300 true pairs
+    got, want = mutual_nearest(d0, d1), xfeat.xfeat.batch_match(d0, d1)
+    for (g0, g1), (w0, w1) in zip(got, want):
+        assert len(g0) >= 300 and torch.equal(g0, w0) and torch.equal(g1, w1)
+
+
 def test_config_key_tracks_output_relevant_options(xfeat):
     same = XFeatStarMatcher(resize_max=448, batch_size=1, name="other", device="cpu")
     assert same.config_key() == xfeat.config_key() and len(xfeat.config_key()) == 12
