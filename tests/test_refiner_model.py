@@ -52,6 +52,29 @@ def test_output_shapes_and_positive_variances():
     torch.testing.assert_close(out.heatmaps[:, 1:].sum((-1, -2)), torch.ones(6, 3))
 
 
+def test_search_skips_candidates_that_push_a_peak_to_the_border_and_needs_a_margin():
+    model = tiny_refiner(patch=9, search=3, search_border=2, search_margin=0.2)
+    g = torch.arange(9.0) - 4
+    gy, gx = torch.meshgrid(g, g, indexing="ij")
+    grid = torch.stack([gx.reshape(-1), gy.reshape(-1)], -1)
+    peaks = {0: (4, 4), 1: (1, 1), 2: (2, -2), 4: (0, 0)}  # candidate -> heatmap peak (x, y) cells
+    variances = {0: 0.01, 1: 0.5, 2: 0.15, 4: 1.0}  # the candidate at the border is the sharpest
+    prob = torch.full((1, 9, 1, 81), 1e-3)
+    var = torch.full((1, 9, 1), 10.0)
+    for k, (x, y) in peaks.items():
+        prob[0, k, 0, int((y + 4) * 9 + x + 4)] = 1.0
+        var[0, k, 0] = variances[k]
+    prob = prob / prob.sum(-1, keepdim=True)
+    cost = model.search_cost(prob, grid, var, torch.ones(1, 1, 1))
+    assert cost[0, 0, 0] > 1e5  # peak 4 cells out, within search_border of the patch border: out
+    assert cost[0, 4, 0] == pytest.approx(0.2)  # the centre at search_margin x its variance
+    assert cost.sum(-1).argmin() == 2  # 0.15 < 0.2: moves; candidate 1 (0.5) would not have
+    var[0, 2, 0] = 0.3
+    assert model.search_cost(prob, grid, var, torch.ones(1, 1, 1)).sum(-1).argmin() == 4  # the centre stays
+    with pytest.raises(ValueError, match="search_margin"):
+        tiny_refiner(search_margin=0.0)
+
+
 @pytest.mark.parametrize("use_transformer", [True, False])
 def test_permuting_query_views_permutes_the_output(use_transformer):
     model = tiny_refiner(use_transformer=use_transformer).eval()

@@ -75,9 +75,12 @@ def test_real_track_benchmark_on_a_scene_folder(tmp_path):
     # whole track may stay where the perturbed reference put it
     assert allp["ncc"]["reprojection"]["median"] < allp["input"]["reprojection"]["median"]
     assert allp["input"]["gt"]["observations"] == res["observations"]
+    # reference fixed: the refined track's own consistency too, over every observation
+    assert fixed["ncc"]["reprojection"]["observations"] == res["observations"]
+    assert fixed["ncc"]["reprojection"]["median"] < fixed["input"]["reprojection"]["median"]
     report = (tmp_path / "report" / "tracks.md").read_text()
     assert report == track_report({"real": {"ring": res}})
-    assert "| ring | ncc |" in report and "reference fixed" in report
+    assert "| ring | ncc |" in report and "reference fixed: reprojection error" in report
     # a listed scene folder that does not exist is an error naming it
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         bad = compose(config_name="eval", overrides=[

@@ -17,6 +17,8 @@ net:
   dim: 64
   patch: 15              # p
   search: 7              # w (1: no reference-location search)
+  search_border: 2       # a candidate that puts a query's heatmap peak within this many cells of the patch border is out
+  search_margin: 0.2     # the reference moves only to a candidate costing < this x the centre's
   blocks: 2              # n attention blocks
   heads: 4
   use_transformer: true  # false: correlate backbone features directly (ablation)

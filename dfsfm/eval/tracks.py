@@ -190,7 +190,10 @@ def evaluate_real_scene(rt, rows, protocols, ckpt=None, perturbation: float = 4.
                         max_views: int = 16, ncc_cfg: dict | None = None, progress: bool = True,
                         search: int = 7) -> dict:
     """{protocol: {row: stats}} on one scene's ground-truth tracks `rt` (see the module docstring).
-    `reference_fixed` rows hold the error of the refined queries; `all_perturbed` rows the
+    `reference_fixed` rows hold the error of the refined queries and, under `reprojection`, that of
+    the triangulated refined tracks (a reference search moves the reference, and the queries follow
+    it to the same new point: their distance to the original point's ground truth then measures the
+    move, the reprojection error whether the track still agrees); `all_perturbed` rows the
     reprojection error of the triangulated refined tracks (`reprojection`) and every observation's
     error to its ground truth (`gt`)."""
     import time
@@ -212,8 +215,9 @@ def evaluate_real_scene(rt, rows, protocols, ckpt=None, perturbation: float = 4.
             xy = inputs[p] if net is None else refine_real(net, rt, inputs[p], segments, progress, feature_memo=memo)
             seconds = time.perf_counter() - t0
             gt_err = np.linalg.norm(xy - rt.obs_xy, axis=1)
-            if p == "reference_fixed":
-                out[p][row] = error_stats(gt_err[is_query], seconds)
+            if p == "reference_fixed":  # with the search the reference moves, and its queries with it
+                out[p][row] = {**error_stats(gt_err[is_query], seconds),
+                               "reprojection": error_stats(triangulated_reprojection(rt, xy))}
             else:
                 out[p][row] = {"reprojection": error_stats(triangulated_reprojection(rt, xy), seconds),
                                "gt": error_stats(gt_err)}
@@ -280,10 +284,15 @@ def _mean_over_scenes(results: dict, protocol: str, row: str, key: str | None) -
     stats = [s[protocol][row] if key is None else s[protocol][row][key] for s in results.values()]
     n = np.array([st["observations"] for st in stats], float)
     out = {k: float(np.average([st[k] for st in stats], weights=n)) for k in stats[0]
-           if k not in ("observations", "median")}
+           if k not in ("observations", "median") and not isinstance(stats[0][k], dict)}
     out["median"] = float(np.median([st["median"] for st in stats]))
     out["observations"] = int(n.sum())
     return out
+
+
+def _row_seconds(row: dict, protocol: str) -> float:
+    """A row's seconds: kept with the query errors (reference fixed) or the reprojection errors."""
+    return (row if protocol == "reference_fixed" else row["reprojection"]).get("seconds", 0.0)
 
 
 def real_tracks_tables(results: dict) -> str:
@@ -294,11 +303,16 @@ def real_tracks_tables(results: dict) -> str:
     for p in PROTOCOLS:
         if p not in first:
             continue
-        parts = [None] if p == "reference_fixed" else ["reprojection", "gt"]
+        parts = [None, "reprojection"] if p == "reference_fixed" else ["reprojection", "gt"]
         for part in parts:
-            title = {None: "reference fixed: refined queries vs ground truth",
-                     "reprojection": "all views perturbed: reprojection error of the triangulated refined track",
-                     "gt": "all views perturbed: refined observations vs ground truth"}[part]
+            if part is not None and part not in next(iter(first[p].values())):
+                continue  # results written before the reference-fixed protocol had it
+            title = {(p, None): "reference fixed: refined queries vs ground truth",
+                     ("reference_fixed", "reprojection"): "reference fixed: reprojection error of the triangulated "
+                                                          "refined track",
+                     ("all_perturbed", "reprojection"): "all views perturbed: reprojection error of the "
+                                                        "triangulated refined track",
+                     ("all_perturbed", "gt"): "all views perturbed: refined observations vs ground truth"}[(p, part)]
             lines += [f"**{title}** (px)", "",
                       "| scene | method | median | mean | <0.5px | <1px | <2px | observations | seconds |",
                       "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
@@ -308,12 +322,10 @@ def real_tracks_tables(results: dict) -> str:
                         st = _mean_over_scenes(results, p, row, part) if len(scenes) > 1 else None
                         if st is None:
                             continue
-                        sec = sum((results[s][p][row] if part is None else results[s][p][row]["reprojection"])
-                                  .get("seconds", 0.0) for s in scenes)
+                        sec = sum(_row_seconds(results[s][p][row], p) for s in scenes)
                     else:
                         st = results[scene][p][row] if part is None else results[scene][p][row][part]
-                        full = results[scene][p][row] if part is None else results[scene][p][row]["reprojection"]
-                        sec = full.get("seconds", 0.0)
+                        sec = _row_seconds(results[scene][p][row], p)
                     lines.append(f"| {scene} | {row} | {st['median']:.2f} | {st['mean']:.2f} | "
                                  f"{100 * st['within_0.5px']:.1f}% | {100 * st['within_1px']:.1f}% | "
                                  f"{100 * st['within_2px']:.1f}% | {st['observations']} | {sec:.1f} |")

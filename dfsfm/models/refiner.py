@@ -201,6 +201,7 @@ class RefinerOutput:
     candidate_offsets: torch.Tensor  # (K, 2) reference offsets of the w x w candidates (px)
     candidate_mean: torch.Tensor  # (T, K, Q, 2) query offsets from the coarse location per candidate
     candidate_variance: torch.Tensor  # (T, K, Q) their variances (0 for padding views)
+    candidate_cost: torch.Tensor | None = None  # (T, K, Q) the search's criterion; None: the variances
 
 
 def extract_patches(features: torch.Tensor, image_index: torch.Tensor, centres: torch.Tensor,
@@ -233,18 +234,33 @@ class MultiViewRefiner(nn.Module):
     peak, which a wide, flat tail cannot drag towards the patch centre. The variance (the loss's
     uncertainty and the reference search's criterion) is always that of the whole heatmap.
     `pos_scale` is the initial scale of the learned positional encoding (0: none at first, so an
-    untrained refiner on a pretrained backbone correlates the backbone's own features)."""
+    untrained refiner on a pretrained backbone correlates the backbone's own features).
+
+    Reference search (w > 1): each of the w x w reference candidates costs the summed variance of its
+    query heatmaps, and the cheapest wins, with two guards. A heatmap whose peak lies near the
+    patch border is cut off there, and a cut heatmap has a smaller variance: without a guard the
+    search prefers the candidate that pushes every match towards the border, which moves the
+    reference by the queries' own error (measured: 3.2 px, as far as the unrefined input). So a
+    candidate whose peak lies within `search_border` cells of the border in any query is out. And
+    the reference moves only when a candidate costs less than `search_margin` x the centre's: among
+    nearly equal candidates on a textured surface the argmin is noise, and the track would drift
+    for nothing."""
 
     def __init__(self, backbone: nn.Module, patch: int = 15, search: int = 7, blocks: int = 2,
                  heads: int = 4, use_transformer: bool = True, temperature: float = 0.1,
-                 readout_radius: int = 0, pos_scale: float = 0.02):
+                 readout_radius: int = 0, pos_scale: float = 0.02, search_border: int = 2,
+                 search_margin: float = 0.2):
         super().__init__()
         if patch % 2 == 0 or search % 2 == 0 or search > patch:
             raise ValueError(f"patch={patch} and search={search} must be odd with search <= patch")
+        if not 0 <= search_border <= patch // 2 or not 0 < search_margin <= 1:
+            raise ValueError(f"search_border={search_border} must be in [0, {patch // 2}] and "
+                             f"search_margin={search_margin} in (0, 1]")
         if readout_radius < 0:
             raise ValueError(f"readout_radius={readout_radius} must be >= 0 (0: the whole heatmap)")
         self.backbone, self.p, self.w = backbone, patch, search
         self.readout_radius = int(readout_radius)
+        self.search_border, self.search_margin = int(search_border), float(search_margin)
         dim = backbone.dim
         self.pos = nn.Parameter(torch.randn(patch * patch, dim) * pos_scale)  # shared by all views
         self.transformer = MultiViewTransformer(dim, blocks, heads) if use_transformer else None
@@ -287,8 +303,8 @@ class MultiViewRefiner(nn.Module):
         if self.readout_radius:
             mean = _local_expectation(prob, grid, self.readout_radius)
         qvalid = valid[:, None, 1:].to(var.dtype)
-        total = (var * qvalid).sum(-1)  # (T, K)
-        best = total.argmin(dim=-1)  # (T,)
+        cost = self.search_cost(prob, grid, var, qvalid)
+        best = cost.sum(-1).argmin(dim=-1)  # (T,)
         centre = (w * w) // 2
         offsets = torch.stack([cx.reshape(-1), cy.reshape(-1)], -1).to(locations.dtype)  # (K, 2)
 
@@ -302,7 +318,27 @@ class MultiViewRefiner(nn.Module):
         loc, v = track(best)
         c_loc, c_v = track(torch.full_like(best, centre))
         heat = torch.cat([prob.new_zeros(T, 1, m), prob[torch.arange(T), best]], dim=1)
-        return RefinerOutput(loc, v, c_loc, c_v, heat.reshape(T, V, p, p), offsets, mean, var * qvalid)
+        return RefinerOutput(loc, v, c_loc, c_v, heat.reshape(T, V, p, p), offsets, mean, var * qvalid, cost)
+
+    def search_cost(self, prob: torch.Tensor, grid: torch.Tensor, var: torch.Tensor,
+                    qvalid: torch.Tensor) -> torch.Tensor:
+        """Per-query cost `(T, K, Q)` of the reference candidates (see the class docstring); a
+        track's candidate is the argmin of the cost summed over its queries (and segments)."""
+        cost = var * qvalid
+        K = cost.shape[1]
+        if K == 1:
+            return cost
+        peak = grid[prob.argmax(dim=-1)].abs().amax(-1)  # (T, K, Q) cells from the patch centre
+        near_border = (peak > self.p // 2 - self.search_border) & (qvalid > 0)
+        centre = K // 2
+        near_border[:, centre] = False  # the centre stays eligible: the fallback
+        cost = cost + near_border.to(cost.dtype) * _OUT_OF_SEARCH
+        scale = torch.ones(K, dtype=cost.dtype, device=cost.device)
+        scale[centre] = self.search_margin
+        return cost * scale[:, None]
+
+
+_OUT_OF_SEARCH = 1e6  # px^2 added to a candidate's cost per query it pushes to the patch border
 
 
 def _local_expectation(prob: torch.Tensor, grid: torch.Tensor, radius: int) -> torch.Tensor:

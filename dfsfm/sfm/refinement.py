@@ -6,7 +6,7 @@ Each iteration:
    chosen by the scale s = depth / focal of its observations (`refine.reference`: the view of median
    scale by default). Tracks with more than `refine.max_views` views are split into segments that
    share the reference view; every observation is refined exactly once (the reference candidate is
-   chosen on the summed variance of all segments of its track).
+   chosen on the search cost summed over all segments of its track, `MultiViewRefiner.search_cost`).
 2. The refiner re-localises every observation (batched, memory-bounded chunks, CPU or GPU); the
    refined locations become the model's keypoints.
 3. `refine.ba_ta_rounds` alternations of BA (Cauchy loss, gauge fixed on the farthest views) and TA
@@ -258,6 +258,7 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
         K = net.w * net.w
         cand_mean = torch.zeros(S, K, max(V - 1, 1), 2, dtype=torch.float64)
         cand_var = torch.zeros(S, K, max(V - 1, 1), dtype=torch.float64)
+        cand_cost = torch.zeros(S, K, max(V - 1, 1), dtype=torch.float64)
         lengths = valid.sum(1)
         order = np.argsort(lengths, kind="stable")
         offsets = None
@@ -270,13 +271,15 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
             out = net.match(batch, loc_t[sel_t, :vb], valid_t[sel_t, :vb])
             cand_mean[sel, :, :vb - 1] = out.candidate_mean.cpu().double()
             cand_var[sel, :, :vb - 1] = out.candidate_variance.cpu().double()
+            cost = out.candidate_variance if out.candidate_cost is None else out.candidate_cost
+            cand_cost[sel, :, :vb - 1] = cost.cpu().double()
             offsets = out.candidate_offsets.cpu()
             bar.update(int(lengths[sel].sum()))
-        # the reference candidate of a track: smallest variance summed over all its segments
+        # the reference candidate of a track: the smallest search cost summed over all its segments
         track = torch.as_tensor(segments.track[s0:s1] - segments.track[s0])
         n_tracks = int(track.max()) + 1
-        per_track = torch.zeros(n_tracks, cand_var.shape[1], dtype=torch.float64)
-        per_track.index_add_(0, track, cand_var.sum(-1))
+        per_track = torch.zeros(n_tracks, cand_cost.shape[1], dtype=torch.float64)
+        per_track.index_add_(0, track, cand_cost.sum(-1))
         best = per_track.argmin(1)[track]  # (S,)
         rows = torch.arange(S)
         q_off = cand_mean[rows, best].numpy()  # (S, Q, 2)
