@@ -76,6 +76,7 @@ refine:                 # iterative refinement: multi-view track refinement + bu
   max_edge: 1024        # refiner features at most this many pixels on the longest side (0: full size)
   chunk_observations: 16384  # observations whose feature patches are held in memory at once
   feature_memory_mb: 4096   # the refiner's feature maps kept (float16) for later chunks and iterations
+  precision: float32    # the refiner's image features: float32 | bfloat16 (autocast: DISK's features ~1.4x faster on a CPU with AMX, 0.001-0.008 px less accurate on real tracks)
   batch_tracks: 128     # track segments per refiner forward pass (memory: ~3 MB per segment of 16 views)
   refiner: learned      # learned (refine.ckpt) | ncc (classical patch alignment, refine.ncc) | none (bundle / topology adjustment only; also false)
   ncc: {template: 15, radius: 7}   # refine.refiner=ncc: the reference's template x template grey patch over each query's +-radius px

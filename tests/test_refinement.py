@@ -86,6 +86,21 @@ def test_refiner_inference_moves_only_within_the_patch_and_handles_chunks():
     np.testing.assert_allclose(turned, one, atol=1e-4)
 
 
+def test_bfloat16_features_stay_close_to_float32():
+    from dfsfm.sfm.refinement import FeatureMemo
+
+    torch.manual_seed(0)
+    net = build_refiner("cnn", dim=16, patch=9, search=1).eval()
+    image = (np.random.default_rng(0).random((48, 64, 3)) * 255).astype(np.uint8)
+    full, s = FeatureMemo().features(net, lambda name: image, "a.png", 0, "cpu")
+    half, _ = FeatureMemo(precision="bfloat16").features(net, lambda name: image, "a.png", 0, "cpu")
+    assert half.dtype == full.dtype == torch.float32 and half.shape == full.shape and s == 1.0
+    assert not torch.equal(half, full)  # computed in bfloat16...
+    assert torch.nn.functional.cosine_similarity(half, full, dim=1).min() > 0.95  # ...and close
+    with pytest.raises(ValueError, match="precision"):
+        FeatureMemo(precision="float8")
+
+
 # ---- the loop on a synthetic scene ---------------------------------------------------------------
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
@@ -216,7 +231,8 @@ def test_refinement_holds_the_distortion_it_is_told_to(scene, coarse, random_ckp
 @pytest.mark.parametrize("ablation", [{"refine.refiner": False}, {"refine.topology": False, "refine.search": 1,
                                                                     "refine.max_views": 2,
                                                                     "refine.reference": "random"},
-                                      {"refine.transformer": False}, {"refine.refiner": "ncc"}])
+                                      {"refine.transformer": False, "refine.precision": "bfloat16"},
+                                      {"refine.refiner": "ncc"}])
 def test_ablation_switches_run(scene, coarse, random_ckpt, tmp_path, ablation):
     summary = refine_existing(scene, coarse, tmp_path / "ablation",
                               **{"refine.iterations": 1, "refine.ckpt": str(random_ckpt), **ablation})
@@ -263,6 +279,7 @@ def test_known_poses_mode_keeps_poses_fixed(scene, random_ckpt, tmp_path):
     ({"refine.device": "tpu"}, "refine.device='tpu'"),
     ({"refine.refiner": "magic"}, "refine.refiner='magic'"),
     ({"refine.ckpt": "/nonexistent/refiner.pt"}, "refine.ckpt=/nonexistent/refiner.pt: no such checkpoint"),
+    ({"refine.precision": "half"}, "refine.precision='half'"),
 ])
 def test_bad_refine_options(scene, tmp_path, override, message):
     with pytest.raises(SfMError, match=message.replace(".", r"\.")):

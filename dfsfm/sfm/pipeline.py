@@ -494,7 +494,7 @@ def _run_sfm(cfg: DictConfig, out: Path, known_poses: bool, progress: bool) -> d
     distortion = summary["cameras"].setdefault("distortion", {"mode": distortion_mode(cfg)})
     distortion["refinement"] = distortion_choice(cfg, colmap.model_observations(coarse))
     final = coarse
-    memo = FeatureMemo(settings.feature_memory_mb << 20)  # the refiner's features of the images, once per run
+    memo = FeatureMemo(settings.feature_memory_mb << 20, settings.precision)  # the refiner's features, once per run
     if settings.iterations:
         rec = colmap.read_reconstruction(out / "coarse")
         try:

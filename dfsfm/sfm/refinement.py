@@ -124,16 +124,23 @@ def _chunks(segments: Segments, budget: int):
         yield start, len(sizes)
 
 
+PRECISIONS = ("float32", "bfloat16")  # of the refiner's image features (refine.precision)
+
+
 class FeatureMemo:
     """The refiner's feature maps of images, kept (float16) for later chunks and iterations up to
     `max_bytes`, least recently used first out. Images do not change during refinement, so each
     image's features are computed once per run when they all fit; float16 is also what cached
-    training features are stored as (`dfsfm.data.feature_cache`)."""
+    training features are stored as (`dfsfm.data.feature_cache`). `precision="bfloat16"` computes
+    them under bfloat16 autocast (faster on CPUs with AMX or AVX-512 BF16, slightly less accurate)."""
 
-    def __init__(self, max_bytes: int = 4 << 30):
+    def __init__(self, max_bytes: int = 4 << 30, precision: str = "float32"):
         from collections import OrderedDict
 
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision={precision!r} is not one of {', '.join(PRECISIONS)}")
         self.max_bytes, self.items, self.bytes = int(max_bytes), OrderedDict(), 0
+        self.precision = precision
 
     def get(self, name: str):
         if name not in self.items:
@@ -162,7 +169,9 @@ class FeatureMemo:
             return hit
         t0 = time.perf_counter()
         x, s = _to_tensor(load_image(name), max_edge, device)
-        feats = self.put(name, net.features(x), s)
+        with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=self.precision == "bfloat16"):
+            computed = net.features(x)
+        feats = self.put(name, computed.float(), s)
         if timings is not None:
             timings["features"] = timings.get("features", 0.0) + time.perf_counter() - t0
         return feats, s
@@ -354,11 +363,12 @@ class RefineSettings:
     chunk_observations: int
     batch_tracks: int
     feature_memory_mb: int
+    precision: str = "float32"
 
     @classmethod
     def from_config(cls, r) -> "RefineSettings":
         def need(key, ok, what):
-            require(r[key], f"refine.{key}", ok, what, number=key != "reference")
+            require(r[key], f"refine.{key}", ok, what, number=key not in ("reference", "precision"))
 
         need("iterations", lambda v: isinstance(v, int) and v >= 0, "an integer >= 0 (0: coarse model only)")
         need("max_views", lambda v: isinstance(v, int) and v >= 2, "an integer >= 2")
@@ -369,10 +379,11 @@ class RefineSettings:
         need("batch_tracks", lambda v: isinstance(v, int) and v > 0, "an integer > 0")
         need("max_edge", lambda v: isinstance(v, int) and v >= 0, "an integer >= 0 (0: full resolution)")
         need("feature_memory_mb", lambda v: isinstance(v, int) and v >= 0, "an integer >= 0 (MB; 0: keep none)")
+        need("precision", lambda v: v in PRECISIONS, f"one of {', '.join(PRECISIONS)}")
         return cls(int(r.iterations), refiner_kind(r.refiner), int(r.max_views), str(r.reference), int(r.ba_ta_rounds),
                    bool(r.topology), float(r.max_error), float(r.min_tri_angle), int(r.ba_max_iterations),
                    resolve_device(str(r.device)), int(r.max_edge), int(r.chunk_observations), int(r.batch_tracks),
-                   int(r.feature_memory_mb))
+                   int(r.feature_memory_mb), str(r.precision))
 
 
 def load_configured_refiner(r):
@@ -418,7 +429,7 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
     names = {int(i): rec.images[i].name for i in rec.images}
     history = []
     # the images' features, once per run (and for the run's report)
-    memo = FeatureMemo(settings.feature_memory_mb << 20) if feature_memo is None else feature_memo
+    memo = FeatureMemo(settings.feature_memory_mb << 20, settings.precision) if feature_memo is None else feature_memo
     if not refine_distortion and not fix_intrinsics:
         colmap.zero_distortion(rec)
 
