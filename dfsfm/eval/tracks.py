@@ -307,7 +307,7 @@ def real_tracks_tables(results: dict) -> str:
         for part in parts:
             if part is not None and part not in next(iter(first[p].values())):
                 continue  # results written before the reference-fixed protocol had it
-            title = {(p, None): "reference fixed: refined queries vs ground truth",
+            title = {("reference_fixed", None): "reference fixed: refined queries vs ground truth",
                      ("reference_fixed", "reprojection"): "reference fixed: reprojection error of the triangulated "
                                                           "refined track",
                      ("all_perturbed", "reprojection"): "all views perturbed: reprojection error of the "
