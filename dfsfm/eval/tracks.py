@@ -27,6 +27,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
+from ..data.files import atomic_write_text
 from ..sfm.refinement import FeatureMemo
 
 
@@ -337,7 +338,6 @@ def run_track_benchmarks(cfg: DictConfig, progress: bool = True) -> dict:
     """`eval.py task=tracks`: the real-track and synthetic-bag benchmarks that are enabled; writes
     `tracks.md` and `tracks.json` into `cfg.output` and returns {"real": ..., "synthetic": ...}."""
     import json
-    import os
 
     out = {}
     if cfg.tracks.real.enabled:
@@ -349,9 +349,7 @@ def run_track_benchmarks(cfg: DictConfig, progress: bool = True) -> dict:
     folder = Path(str(cfg.output))
     folder.mkdir(parents=True, exist_ok=True)
     for name, text in (("tracks.md", track_report(out)), ("tracks.json", json.dumps(out, indent=1))):
-        tmp = folder / (name + ".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, folder / name)
+        atomic_write_text(folder / name, text)
     return out
 
 

@@ -87,7 +87,7 @@ class NCCRefiner(nn.Module):
         heat = torch.zeros(T, V, s, s, dtype=locations.dtype, device=locations.device)
         heat[:, 1:] = score.reshape(T, Q, s, s).to(locations.dtype) * qvalid[..., None, None]
         zero = torch.zeros(1, 2, dtype=locations.dtype, device=locations.device)
-        return RefinerOutput(loc, v, loc, v, heat, zero, mean[:, None], var[:, None])
+        return RefinerOutput(loc, v, loc, v, heat, zero, mean[:, None], var[:, None], var[:, None])
 
 
 def _parabola(score: torch.Tensor, py: torch.Tensor, px: torch.Tensor, axis: int) -> torch.Tensor:

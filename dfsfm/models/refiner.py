@@ -201,7 +201,7 @@ class RefinerOutput:
     candidate_offsets: torch.Tensor  # (K, 2) reference offsets of the w x w candidates (px)
     candidate_mean: torch.Tensor  # (T, K, Q, 2) query offsets from the coarse location per candidate
     candidate_variance: torch.Tensor  # (T, K, Q) their variances (0 for padding views)
-    candidate_cost: torch.Tensor | None = None  # (T, K, Q) the search's criterion; None: the variances
+    candidate_cost: torch.Tensor  # (T, K, Q) the reference search's criterion (MultiViewRefiner.search_cost)
 
 
 def extract_patches(features: torch.Tensor, image_index: torch.Tensor, centres: torch.Tensor,

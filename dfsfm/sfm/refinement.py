@@ -280,8 +280,7 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
             out = net.match(batch, loc_t[sel_t, :vb], valid_t[sel_t, :vb])
             cand_mean[sel, :, :vb - 1] = out.candidate_mean.cpu().double()
             cand_var[sel, :, :vb - 1] = out.candidate_variance.cpu().double()
-            cost = out.candidate_variance if out.candidate_cost is None else out.candidate_cost
-            cand_cost[sel, :, :vb - 1] = cost.cpu().double()
+            cand_cost[sel, :, :vb - 1] = out.candidate_cost.cpu().double()
             offsets = out.candidate_offsets.cpu()
             bar.update(int(lengths[sel].sum()))
         # the reference candidate of a track: the smallest search cost summed over all its segments
