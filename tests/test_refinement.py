@@ -94,6 +94,7 @@ def test_bfloat16_features_stay_close_to_float32():
     image = (np.random.default_rng(0).random((48, 64, 3)) * 255).astype(np.uint8)
     full, s = FeatureMemo().features(net, lambda name: image, "a.png", 0, "cpu")
     half, _ = FeatureMemo(precision="bfloat16").features(net, lambda name: image, "a.png", 0, "cpu")
+    full, half = full.dense(), half.dense()
     assert half.dtype == full.dtype == torch.float32 and half.shape == full.shape and s == 1.0
     assert not torch.equal(half, full)  # computed in bfloat16...
     assert torch.nn.functional.cosine_similarity(half, full, dim=1).min() > 0.95  # ...and close

@@ -7,7 +7,7 @@ import pytest
 import torch
 from skimage import data
 
-from dfsfm.models.refiner import (CNNBackbone, MultiViewRefiner, build_refiner, extract_patches,
+from dfsfm.models.refiner import (CNNBackbone, FeatureMap, MultiViewRefiner, build_refiner, extract_patches,
                                   refinement_loss)
 
 
@@ -36,6 +36,47 @@ def test_extract_patches_samples_at_pixel_centres():
     assert patches.shape == (1, 2, 5, 5, 2)
     np.testing.assert_allclose(patches[0, 0, 2, 2].numpy(), [10, 7], atol=1e-5)
     np.testing.assert_allclose(patches[0, 1, 0, 4].numpy(), [17.25, 7.5], atol=1e-5)  # offset (+2, -2)
+
+
+def test_feature_map_patches_equal_extract_patches_inside_and_across_the_border():
+    torch.manual_seed(0)
+    feat = torch.randn(1, 8, 20, 30)
+    fmap = FeatureMap(feat, dtype=torch.float32)
+    centres = torch.tensor([[10.0, 7.0], [15.25, 9.5], [0.3, 0.7], [-3.6, 18.2], [29.9, 19.99], [40.0, -9.0]])
+    centres = torch.cat([centres, torch.rand(50, 2) * torch.tensor([36.0, 26.0]) - 3])
+    want = extract_patches(feat, torch.zeros(1, len(centres), dtype=torch.long), centres[None], 7)[0]
+    got = fmap.patches(centres, 7, block=16)
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(fmap.dense(), feat)
+    assert FeatureMap(feat).nbytes == (20 * 30 + 1) * 8 * 2  # float16 rows and the zero padding row
+
+
+@pytest.mark.parametrize("transformer", [False, True])
+def test_match_on_token_maps_equals_match_on_feature_patches(transformer):
+    """`token_features` + `match(tokens=True)` (inference) gives what `match` on the backbone's
+    feature patches gives (training); without the transformer, the direct cosine read-out equals
+    normalising the encoded tokens."""
+    torch.manual_seed(0)
+    net = build_refiner("disk", dim=128, fusion="linear", pretrained=False, train_backbone=False, patch=9,
+                        search=3, use_transformer=transformer, pos_scale=0.3).eval()
+    with torch.no_grad():
+        net.backbone.project.weight.add_(0.2 * torch.randn(128, 128))
+        images, index, loc, valid = batch(B=1, H=32, W=48)
+        index.zero_()
+        plain = net(net.features(images), index, loc, valid)
+        fast = net.match(FeatureMap(net.token_features(images), torch.float32).patches(loc.reshape(-1, 2), 9)
+                         .reshape(*valid.shape, 9, 9, 128), loc, valid, tokens=True)
+        torch.testing.assert_close(fast.candidate_mean, plain.candidate_mean, atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(fast.candidate_variance, plain.candidate_variance, atol=1e-4, rtol=1e-4)
+        if not transformer:  # the explicit formula: cosine of the encoded tokens
+            tok = net.backbone.tokens(extract_patches(net.features(images), index, loc, 9).flatten(2, 3)) + net.pos
+            tok = torch.nn.functional.normalize(tok, dim=-1)
+            cand = torch.tensor([30, 31, 32, 39, 40, 41, 48, 49, 50])  # the central 3 x 3 cells of 9 x 9
+            prob = (torch.einsum("tkc,tqmc->tkqm", tok[:, 0, cand], tok[:, 1:]) / net.log_temperature.exp()).softmax(-1)
+            g = torch.arange(9.0) - 4
+            gy, gx = torch.meshgrid(g, g, indexing="ij")
+            mean = torch.einsum("tkqm,md->tkqd", prob, torch.stack([gx.reshape(-1), gy.reshape(-1)], -1))
+            torch.testing.assert_close(plain.candidate_mean, mean, atol=1e-4, rtol=1e-4)
 
 
 def test_output_shapes_and_positive_variances():

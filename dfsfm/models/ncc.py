@@ -42,6 +42,8 @@ class NCCRefiner(nn.Module):
         weights = images.new_tensor(_GREY).view(1, 3, 1, 1)
         return (images * weights).sum(1, keepdim=True)
 
+    token_features = features  # no per-pixel token map: `match(..., tokens=True)` is the same
+
     def forward(self, features: torch.Tensor, image_index: torch.Tensor, locations: torch.Tensor,
                 valid: torch.Tensor) -> RefinerOutput:
         return self.match(extract_patches(features, image_index, locations, self.p), locations, valid)
@@ -63,8 +65,9 @@ class NCCRefiner(nn.Module):
         # corr uses the zero-mean template, so the window mean drops out of the numerator
         return corr / (tnorm[:, None, None] * qvar.sqrt() + self.eps)
 
-    def match(self, patches: torch.Tensor, locations: torch.Tensor, valid: torch.Tensor) -> RefinerOutput:
-        """`patches (T, V, p, p, 1)` grey windows, view 0 the reference."""
+    def match(self, patches: torch.Tensor, locations: torch.Tensor, valid: torch.Tensor,
+              tokens: bool = False) -> RefinerOutput:
+        """`patches (T, V, p, p, 1)` grey windows, view 0 the reference (`tokens` is ignored)."""
         T, V = valid.shape
         r, p = self.radius, self.p
         grey = patches[..., 0]

@@ -225,6 +225,53 @@ def extract_patches(features: torch.Tensor, image_index: torch.Tensor, centres: 
     return out
 
 
+class FeatureMap:
+    """One image's feature map kept for sampling many patches: channels last, as rows `(H * W + 1, C)`
+    (row y * W + x is pixel (x, y); the last row is zeros, the padding), in `dtype`.
+
+    `patches` samples exactly what `extract_patches` does (bilinear, zero padding, pixel centres at
+    integers), but the p x p cells of a patch share one fractional offset: it gathers each patch's
+    (p + 1)^2 integer window of rows and interpolates along x, then y. On a CPU this is several times
+    faster than `grid_sample` over a channels-first map, which reads every channel's plane."""
+
+    def __init__(self, features: torch.Tensor, dtype: torch.dtype = torch.float16):
+        """`features (1, C, H, W)` or `(C, H, W)`."""
+        f = features[0] if features.dim() == 4 else features
+        C, H, W = f.shape
+        self.height, self.width, self.channels = int(H), int(W), int(C)
+        self.rows = torch.cat([f.permute(1, 2, 0).reshape(H * W, C), f.new_zeros(1, C)]).to(dtype).contiguous()
+
+    @property
+    def nbytes(self) -> int:
+        return self.rows.numel() * self.rows.element_size()
+
+    def dense(self) -> torch.Tensor:
+        """The map as `(1, C, H, W)` float32."""
+        H, W = self.height, self.width
+        return self.rows[:-1].float().reshape(H, W, -1).permute(2, 0, 1)[None]
+
+    def patches(self, centres: torch.Tensor, p: int, block: int = 1024) -> torch.Tensor:
+        """Bilinear `p x p` patches at integer offsets around `centres (N, 2)` (map pixels) ->
+        `(N, p, p, C)` float32; computed `block` patches at a time to bound the window memory."""
+        out = torch.empty(len(centres), p, p, self.channels, device=self.rows.device)
+        r = p // 2
+        off = torch.arange(-r, r + 2, device=self.rows.device)
+        H, W = self.height, self.width
+        for b0 in range(0, len(centres), block):
+            c = centres[b0:b0 + block].to(torch.float64)
+            origin = torch.floor(c)
+            frac = (c - origin).to(torch.float32)
+            xs = origin[:, 0].long()[:, None] + off  # (n, p + 1)
+            ys = origin[:, 1].long()[:, None] + off
+            inside = ((ys >= 0) & (ys < H))[:, :, None] & ((xs >= 0) & (xs < W))[:, None, :]
+            idx = torch.where(inside, ys[:, :, None] * W + xs[:, None, :], H * W)
+            win = self.rows.index_select(0, idx.reshape(-1)).float().reshape(len(c), p + 1, p + 1, -1)
+            fx, fy = frac[:, 0, None, None, None], frac[:, 1, None, None, None]
+            alongx = torch.lerp(win[:, :, :p], win[:, :, 1:], fx)  # (n, p + 1, p, C)
+            out[b0:b0 + block] = torch.lerp(alongx[:, :p], alongx[:, 1:], fy)
+        return out
+
+
 class MultiViewRefiner(nn.Module):
     """Backbone + multi-view transformer + correlation head. `use_transformer=False` correlates the
     backbone features directly (ablation); `search=1` disables the reference-location search.
@@ -271,30 +318,45 @@ class MultiViewRefiner(nn.Module):
     def features(self, images: torch.Tensor) -> torch.Tensor:
         return self.backbone(images)
 
+    def token_features(self, images: torch.Tensor) -> torch.Tensor:
+        """`features` with the backbone's per-pixel token map already applied, for
+        `match(..., tokens=True)`: sampling is linear and the map has no bias, so mapping the whole
+        feature map once equals mapping every sampled patch (inference samples each image's map many
+        times, in every refinement iteration)."""
+        f = self.features(images)
+        return self.backbone.tokens(f.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+
     def forward(self, features: torch.Tensor, image_index: torch.Tensor, locations: torch.Tensor,
                 valid: torch.Tensor) -> RefinerOutput:
         patches = extract_patches(features, image_index, locations, self.p)  # (T, V, p, p, C)
         return self.match(patches, locations, valid)
 
-    def match(self, patches: torch.Tensor, locations: torch.Tensor, valid: torch.Tensor) -> RefinerOutput:
-        """The transformer and correlation head on already extracted `patches (T, V, p, p, C)`."""
+    def match(self, patches: torch.Tensor, locations: torch.Tensor, valid: torch.Tensor,
+              tokens: bool = False) -> RefinerOutput:
+        """The transformer and correlation head on already extracted `patches (T, V, p, p, C)` of
+        `features` (`tokens=True`: of `token_features`)."""
         p, w, m = self.p, self.w, self.p * self.p
         T, V = valid.shape
-        tokens = self.backbone.tokens(rearrange(patches, "t v y x c -> t v (y x) c")) + self.pos
-        ref, query = tokens[:, 0], rearrange(tokens[:, 1:], "t q m c -> t (q m) c")
-        qmask = valid[:, 1:, None].expand(T, V - 1, m).reshape(T, -1)
-        if self.transformer is not None:
-            ref, query = self.transformer(ref, query, qmask)
-        ref = F.normalize(ref, dim=-1)
-        query = F.normalize(rearrange(query, "t (q m) c -> t q m c", m=m), dim=-1)
+        flat = rearrange(patches, "t v y x c -> t v (y x) c")
+        if not tokens:
+            flat = self.backbone.tokens(flat)
         # candidate reference locations: the central w x w tokens of the reference patch
-        r = torch.arange(w, device=ref.device) - w // 2
+        r = torch.arange(w, device=patches.device) - w // 2
         cy, cx = torch.meshgrid(r, r, indexing="ij")
         cand = ((cy + p // 2) * p + (cx + p // 2)).reshape(-1)  # (w*w,)
-        cand_feat = ref[:, cand]  # (T, K, C)
-        logits = torch.einsum("tkc,tqmc->tkqm", cand_feat, query) / self.log_temperature.exp()
+        if self.transformer is not None:
+            tok = flat + self.pos
+            ref, query = tok[:, 0], rearrange(tok[:, 1:], "t q m c -> t (q m) c")
+            qmask = valid[:, 1:, None].expand(T, V - 1, m).reshape(T, -1)
+            ref, query = self.transformer(ref, query, qmask)
+            cand_feat = F.normalize(ref[:, cand], dim=-1)  # (T, K, C)
+            query = F.normalize(rearrange(query, "t (q m) c -> t q m c", m=m), dim=-1)
+            logits = torch.einsum("tkc,tqmc->tkqm", cand_feat, query)
+        else:
+            logits = _cosine_to_candidates(flat[:, 0, cand] + self.pos[cand], flat[:, 1:], self.pos)
+        logits = logits / self.log_temperature.exp()
         prob = logits.softmax(dim=-1)  # (T, K, Q, m)
-        g = torch.arange(p, device=ref.device, dtype=locations.dtype) - p // 2
+        g = torch.arange(p, device=patches.device, dtype=locations.dtype) - p // 2
         gy, gx = torch.meshgrid(g, g, indexing="ij")
         grid = torch.stack([gx.reshape(-1), gy.reshape(-1)], -1)  # (m, 2)
         mean = torch.einsum("tkqm,md->tkqd", prob, grid)
@@ -309,7 +371,7 @@ class MultiViewRefiner(nn.Module):
         offsets = torch.stack([cx.reshape(-1), cy.reshape(-1)], -1).to(locations.dtype)  # (K, 2)
 
         def track(k):
-            idx = torch.arange(T, device=ref.device)
+            idx = torch.arange(T, device=patches.device)
             q_loc = locations[:, 1:] + mean[idx, k]
             r_loc = locations[:, :1] + offsets[k][:, None]
             v = torch.cat([var.new_zeros(T, 1), var[idx, k]], dim=1)
@@ -336,6 +398,18 @@ class MultiViewRefiner(nn.Module):
         scale = torch.ones(K, dtype=cost.dtype, device=cost.device)
         scale[centre] = self.search_margin
         return cost * scale[:, None]
+
+
+def _cosine_to_candidates(cand: torch.Tensor, query: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+    """Cosine similarity `(T, K, Q, m)` of the candidate tokens `cand (T, K, C)` (position encoding
+    included) to the query tokens `query (T, Q, m, C)` plus `pos (m, C)`, without forming the
+    encoded, normalised query tokens: <q + e, c> = <q, c> + <e, c> and
+    |q + e|^2 = |q|^2 + 2 <q, e> + |e|^2 need only reads of the query patches."""
+    c = F.normalize(cand, dim=-1)
+    dot = torch.einsum("tkc,tqmc->tkqm", c, query) + torch.einsum("tkc,mc->tkm", c, pos)[:, :, None]
+    sq = torch.linalg.vector_norm(query, dim=-1).square() + 2 * torch.einsum("tqmc,mc->tqm", query, pos) \
+        + pos.pow(2).sum(-1)
+    return dot / sq.clamp_min(0).sqrt().clamp_min(1e-12)[:, None]
 
 
 _OUT_OF_SEARCH = 1e6  # px^2 added to a candidate's cost per query it pushes to the patch border

@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from ..models.refiner import extract_patches
+from ..models.refiner import FeatureMap
 from .options import require
 
 log = logging.getLogger("dfsfm")
@@ -128,11 +128,13 @@ PRECISIONS = ("float32", "bfloat16")  # of the refiner's image features (refine.
 
 
 class FeatureMemo:
-    """The refiner's feature maps of images, kept (float16) for later chunks and iterations up to
-    `max_bytes`, least recently used first out. Images do not change during refinement, so each
-    image's features are computed once per run when they all fit; float16 is also what cached
-    training features are stored as (`dfsfm.data.feature_cache`). `precision="bfloat16"` computes
-    them under bfloat16 autocast (faster on CPUs with AMX or AVX-512 BF16, slightly less accurate)."""
+    """The refiner's token feature maps of images (`token_features`, as `FeatureMap`s: channels last,
+    float16), kept for later chunks and iterations up to `max_bytes`, least recently used first out.
+    Images do not change during refinement, so each image's features are computed once per run when
+    they all fit; float16 is also what cached training features are stored as
+    (`dfsfm.data.feature_cache`). A memo belongs to one refiner (its token map is applied).
+    `precision="bfloat16"` computes them under bfloat16 autocast (faster on CPUs with AMX or
+    AVX-512 BF16, slightly less accurate)."""
 
     def __init__(self, max_bytes: int = 4 << 30, precision: str = "float32"):
         from collections import OrderedDict
@@ -142,26 +144,25 @@ class FeatureMemo:
         self.max_bytes, self.items, self.bytes = int(max_bytes), OrderedDict(), 0
         self.precision = precision
 
-    def get(self, name: str):
+    def get(self, name: str) -> tuple[FeatureMap, float] | None:
         if name not in self.items:
             return None
         self.items.move_to_end(name)
-        feats, s = self.items[name]
-        return feats.float(), s
+        return self.items[name]
 
-    def put(self, name: str, feats: torch.Tensor, s: float) -> torch.Tensor:
-        """Store `feats` (as float16) and return the stored values as float32."""
-        half = feats.half()
-        size = half.numel() * 2
-        if size <= self.max_bytes:
-            self.items[name] = (half, s)
-            self.bytes += size
+    def put(self, name: str, feats: torch.Tensor, s: float) -> FeatureMap:
+        """Store `feats (1, C, H, W)` as a float16 `FeatureMap` (when it fits) and return it."""
+        fmap = FeatureMap(feats)
+        if fmap.nbytes <= self.max_bytes:
+            self.items[name] = (fmap, s)
+            self.bytes += fmap.nbytes
             while self.bytes > self.max_bytes:
                 _, (old, _) = self.items.popitem(last=False)
-                self.bytes -= old.numel() * 2
-        return half.float()
+                self.bytes -= old.nbytes
+        return fmap
 
-    def features(self, net, load_image, name: str, max_edge: int, device, timings: dict | None = None):
+    def features(self, net, load_image, name: str, max_edge: int, device,
+                 timings: dict | None = None) -> tuple[FeatureMap, float]:
         """`(feature map, scale)` of image `name`: kept ones, else computed at most `max_edge` pixels
         and kept when there is room; the seconds spent computing add to `timings["features"]`."""
         hit = self.get(name)
@@ -170,11 +171,11 @@ class FeatureMemo:
         t0 = time.perf_counter()
         x, s = _to_tensor(load_image(name), max_edge, device)
         with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=self.precision == "bfloat16"):
-            computed = net.features(x)
-        feats = self.put(name, computed.float(), s)
+            computed = net.token_features(x)
+        fmap = self.put(name, computed.float(), s)
         if timings is not None:
             timings["features"] = timings.get("features", 0.0) + time.perf_counter() - t0
-        return feats, s
+        return fmap, s
 
 
 def _to_tensor(image: np.ndarray, max_edge: int, device) -> tuple[torch.Tensor, float]:
@@ -224,7 +225,6 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
             sel = image_id == iid
             refined[sel] = unrotate_points(refined[sel], turn_of[image_names[iid]], size)
         return refined, variance
-    p = net.p
     refined = np.asarray(locations, np.float64).copy()
     variance = np.zeros(len(locations))
     net = net.to(device)
@@ -233,34 +233,20 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
     for s0, s1 in _chunks(segments, chunk_observations):
         seg = segments.obs[s0:s1]
         valid = seg >= 0
-        slots = np.flatnonzero(valid.ravel())
-        slot_obs = seg.ravel()[slots]
-        slot_img = image_id[slot_obs]
-        loc_scaled = np.zeros((len(slots), 2))
-        slot_scale = np.ones(len(slots))  # feature-map / original-image scale of each slot
-        patches = None
-        for iid in np.unique(slot_img):
-            name = image_names[int(iid)]
-            feats, s = feature_memo.features(net, load_image, name, max_edge, device, timings)
-            sel = np.flatnonzero(slot_img == iid)
-            loc = (locations[slot_obs[sel]] + 0.5) * s - 0.5
-            loc_scaled[sel], slot_scale[sel] = loc, s
-            pt = extract_patches(feats, torch.zeros(1, len(sel), dtype=torch.long, device=device),
-                                 torch.as_tensor(loc[None], dtype=torch.float32, device=device), p)[0]
-            if patches is None:
-                patches = feats.new_zeros(len(slots), p, p, feats.shape[1])
-            patches[torch.as_tensor(sel, device=device)] = pt
-        # per batch of segments, the (S, V, p, p, C) layout with zero padding views
         S, V = seg.shape
-        slot_of = np.full(S * V, -1, np.int64)
-        slot_of[slots] = np.arange(len(slots))
-        slot_of = torch.as_tensor(slot_of.reshape(S, V), device=device)
-        loc_full = np.zeros((S * V, 2))
-        loc_full[slots] = loc_scaled
-        scale_full = np.ones(S * V)
-        scale_full[slots] = slot_scale
-        scale_full = scale_full.reshape(S, V)
-        loc_t = torch.as_tensor(loc_full.reshape(S, V, 2), dtype=torch.float32, device=device)
+        # per slot (segment, view): its image, its location in that image's feature map and the
+        # map / original-image scale; padding slots keep image -1
+        slot_img = np.where(valid, image_id[np.maximum(seg, 0)], -1)
+        loc_full = np.zeros((S, V, 2))
+        scale_full = np.ones((S, V))
+        maps = {}
+        for iid in np.unique(slot_img[valid]):
+            fmap, s = feature_memo.features(net, load_image, image_names[int(iid)], max_edge, device, timings)
+            maps[int(iid)] = fmap
+            at = slot_img == iid
+            loc_full[at] = (locations[seg[at]] + 0.5) * s - 0.5
+            scale_full[at] = s
+        loc_t = torch.as_tensor(loc_full, dtype=torch.float32, device=device)
         valid_t = torch.as_tensor(valid, device=device)
         # batches of segments of similar length, each cut to its longest: short tracks (most of
         # them) are not padded to the longest track of the chunk
@@ -275,9 +261,8 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
             sel = order[b0:b0 + batch_tracks]
             vb = int(lengths[sel].max())
             sel_t = torch.as_tensor(sel, device=device)
-            idx = slot_of[sel_t, :vb]
-            batch = patches[idx.clamp_min(0)] * (idx >= 0)[..., None, None, None]
-            out = net.match(batch, loc_t[sel_t, :vb], valid_t[sel_t, :vb])
+            batch = _gather_batch(maps, slot_img[sel, :vb], loc_t[sel_t, :vb], net.p, device)
+            out = net.match(batch, loc_t[sel_t, :vb], valid_t[sel_t, :vb], tokens=True)
             cand_mean[sel, :, :vb - 1] = out.candidate_mean.cpu().double()
             cand_var[sel, :, :vb - 1] = out.candidate_variance.cpu().double()
             cand_cost[sel, :, :vb - 1] = out.candidate_cost.cpu().double()
@@ -306,6 +291,22 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
     return refined, variance
 
 
+def _gather_batch(maps: dict[int, FeatureMap], slot_img: np.ndarray, loc: torch.Tensor, p: int,
+                  device) -> torch.Tensor:
+    """Patches `(S, V, p, p, C)` of the slots `slot_img (S, V)` (image ids, -1: padding, zeros) at
+    `loc (S, V, 2)` (feature-map pixels) from their images' token maps."""
+    S, V = slot_img.shape
+    C = next(iter(maps.values())).channels
+    batch = torch.empty(S * V, p, p, C, device=device)
+    flat_img = slot_img.reshape(-1)
+    flat_loc = loc.reshape(-1, 2)
+    batch[torch.as_tensor(np.flatnonzero(flat_img < 0), device=device)] = 0
+    for iid in np.unique(flat_img[flat_img >= 0]):
+        at = torch.as_tensor(np.flatnonzero(flat_img == iid), device=device)
+        batch[at] = maps[int(iid)].patches(flat_loc[at], p)
+    return batch.reshape(S, V, p, p, C)
+
+
 SHIFT_BINS_PX = np.arange(0.0, 8.01, 0.25)  # the histogram of keypoint shifts in summary.json
 
 
@@ -321,16 +322,15 @@ def track_heatmaps(net, load_image, names: list[str], locations: np.ndarray, max
     memo = FeatureMemo(0) if feature_memo is None else feature_memo  # none kept without one
     patches, scales, scaled = [], [], []
     for name, xy in zip(names, np.asarray(locations, np.float64)):
-        feats, s = memo.features(net, load_image, name, max_edge, device)
+        fmap, s = memo.features(net, load_image, name, max_edge, device)
         loc = (xy + 0.5) * s - 0.5
-        patches.append(extract_patches(feats, torch.zeros(1, 1, dtype=torch.long, device=device),
-                                       torch.as_tensor(loc[None, None], dtype=torch.float32, device=device), p)[0, 0])
+        patches.append(fmap.patches(torch.as_tensor(loc[None], dtype=torch.float32, device=device), p)[0])
         scales.append(s)
         scaled.append(loc)
     V = len(names)
     out = net.match(torch.stack(patches)[None], torch.as_tensor(np.array(scaled)[None], dtype=torch.float32,
                                                                  device=device),
-                    torch.ones(1, V, dtype=torch.bool, device=device))
+                    torch.ones(1, V, dtype=torch.bool, device=device), tokens=True)
     return out.heatmaps[0].float().cpu().numpy(), np.array(scales)
 
 
