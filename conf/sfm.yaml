@@ -73,6 +73,7 @@ refine:                 # iterative refinement: multi-view track refinement + bu
   max_error: 3.0        # epsilon (px): topology adjustment's complete / merge / filter threshold
   min_tri_angle: 1.5    # degrees: points seen under a smaller angle are filtered
   ba_max_iterations: 100
+  ba_function_tolerance: 1.0e-6  # BA stops when an iteration lowers the cost by less than this fraction (0: COLMAP's, all ba_max_iterations)
   max_edge: 1024        # refiner features at most this many pixels on the longest side (0: full size)
   chunk_observations: 16384  # observations whose feature patches are held in memory at once
   feature_memory_mb: 4096   # the refiner's feature maps kept (float16) for later chunks and iterations

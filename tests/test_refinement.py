@@ -190,6 +190,20 @@ def test_bundle_adjustment_keeps_the_gauge_view(coarse):
     assert any(np.abs(rec.images[i].cam_from_world().matrix() - m).max() > 1e-9 for i, m in moved.items())
 
 
+def test_bundle_adjustment_stops_at_the_function_tolerance(coarse):
+    _, cdir = coarse
+    models, steps = [], []
+    for tol in (0.0, 1e-6):
+        rec = colmap.read_reconstruction(cdir / "coarse")
+        steps.append(colmap.bundle_adjust(rec, max_iterations=60, num_threads=1, function_tolerance=tol))
+        models.append(rec)
+    assert steps[0] == 61 or steps[0] > steps[1]  # COLMAP's 0 runs every iteration (plus the initial one)
+    assert 0 < steps[1] < steps[0]
+    for iid in models[0].reg_image_ids():
+        a, b = (m.images[iid].projection_center() for m in models)
+        assert np.linalg.norm(a - b) < 2e-3 * np.linalg.norm(a)  # the same solution, to 0.2 % of the scene
+
+
 def test_bundle_adjustment_can_hold_the_radial_distortion(coarse):
     _, cdir = coarse
     for refine_distortion in (False, True):

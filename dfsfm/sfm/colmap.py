@@ -520,19 +520,23 @@ def zero_distortion(rec: pycolmap.Reconstruction) -> None:
 
 def bundle_adjust(rec: pycolmap.Reconstruction, refine_poses: bool = True, refine_intrinsics: bool = True,
                   loss_scale: float = 1.0, max_iterations: int = 100, num_threads: int = -1,
-                  refine_distortion: bool = True) -> None:
+                  refine_distortion: bool = True, function_tolerance: float = 1e-6) -> int:
     """Bundle adjustment of all registered images and points with a Cauchy loss; the radial
     distortion is refined with the focal length unless `refine_distortion=False`.
 
     Gauge (paper supplementary, after COLMAP): the pose of one of the two farthest-apart views is
     held fixed; COLMAP's two-camera gauge then fixes one translation component of a second view.
     `refine_poses=False` holds every pose fixed (known-pose triangulation refinement).
+    `function_tolerance`: Ceres stops when an iteration lowers the cost by less than this fraction
+    (Ceres' default; COLMAP's 0 runs all `max_iterations` on refined keypoints, whose last
+    iterations change the cost by parts per million). Returns the number of solver steps taken.
     """
     o = pycolmap.BundleAdjustmentOptions()
     o.print_summary = False
     o.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     o.ceres.loss_function_scale = float(loss_scale)
     o.ceres.solver_options.max_num_iterations = int(max_iterations)
+    o.ceres.solver_options.function_tolerance = float(function_tolerance)
     o.ceres.solver_options.num_threads = int(num_threads)
     o.refine_focal_length = bool(refine_intrinsics)
     o.refine_extra_params = bool(refine_intrinsics and refine_distortion)
@@ -545,8 +549,10 @@ def bundle_adjust(rec: pycolmap.Reconstruction, refine_poses: bool = True, refin
         fixed, _ = farthest_views(rec)
         config.set_constant_rig_from_world_pose(rec.images[fixed].frame_id)
         config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-    pycolmap.create_default_bundle_adjuster(o, config, rec).solve()
+    summary = pycolmap.create_default_bundle_adjuster(o, config, rec).solve()
     rec.update_point_3d_errors()
+    steps = summary.ceres_summary
+    return int(steps.num_successful_steps + steps.num_unsuccessful_steps)
 
 
 class TopologyAdjuster:

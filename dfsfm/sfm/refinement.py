@@ -363,6 +363,7 @@ class RefineSettings:
     batch_tracks: int
     feature_memory_mb: int
     precision: str = "float32"
+    ba_function_tolerance: float = 1e-6
 
     @classmethod
     def from_config(cls, r) -> "RefineSettings":
@@ -379,10 +380,12 @@ class RefineSettings:
         need("max_edge", lambda v: isinstance(v, int) and v >= 0, "an integer >= 0 (0: full resolution)")
         need("feature_memory_mb", lambda v: isinstance(v, int) and v >= 0, "an integer >= 0 (MB; 0: keep none)")
         need("precision", lambda v: v in PRECISIONS, f"one of {', '.join(PRECISIONS)}")
+        need("ba_function_tolerance", lambda v: isinstance(v, (int, float)) and v >= 0,
+             "a number >= 0 (0: always ba_max_iterations)")
         return cls(int(r.iterations), refiner_kind(r.refiner), int(r.max_views), str(r.reference), int(r.ba_ta_rounds),
                    bool(r.topology), float(r.max_error), float(r.min_tri_angle), int(r.ba_max_iterations),
                    resolve_device(str(r.device)), int(r.max_edge), int(r.chunk_observations), int(r.batch_tracks),
-                   int(r.feature_memory_mb), str(r.precision))
+                   int(r.feature_memory_mb), str(r.precision), float(r.ba_function_tolerance))
 
 
 def load_configured_refiner(r):
@@ -445,7 +448,8 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
     def bundle_adjust():
         with timed("bundle_adjustment"):
             colmap.bundle_adjust(rec, refine_poses=not fix_poses, refine_intrinsics=not fix_intrinsics,
-                                 max_iterations=settings.ba_max_iterations, num_threads=num_threads,
+                                 max_iterations=settings.ba_max_iterations,
+                                 function_tolerance=settings.ba_function_tolerance, num_threads=num_threads,
                                  refine_distortion=refine_distortion)
 
     for it in range(settings.iterations):
