@@ -51,6 +51,7 @@ verification:
   ransac_max_error: auto  # px, or auto: half of quantization.r (4 px for r = 8; 4 px when r = 0)
   min_num_inliers: 15
   min_inlier_ratio: 0.3 # of a pair's matches (COLMAP's verification)
+  max_num_trials: 10000 # RANSAC samples per model at most (COLMAP's); pairs that do not overlap cost all of them
   weak_pair_min_inlier_ratio: 0.6  # a pair below this ratio is dropped unless it is among the keep_top_k pairs with
   keep_top_k: 5                    # most inliers of both its images (0 ratio: keep all); wrong semi-dense matches
                                    # of views that do not overlap, or of a symmetric object's far side, fit F at 30-50 %

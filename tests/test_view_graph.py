@@ -50,3 +50,30 @@ def test_no_image_loses_its_last_link(tmp_path):
     _database(db, pairs)
     removed = prune_weak_pairs(db, keep_top_k=2, min_inlier_ratio=0.6)
     assert [(a, b) for a, b, *_ in removed] == [("2.png", "5.png")]  # (1,5), 5's strongest, stays
+
+
+def _two_view_database(path, inliers=60, outliers=140, seed=0):
+    """Two views of random 3D points (a sideways step), `inliers` true matches among random ones."""
+    rng = np.random.default_rng(seed)
+    cam = Camera("SIMPLE_RADIAL", 640, 480, np.array([500.0, 319.5, 239.5, 0.0]))
+    X = np.c_[rng.uniform(-2, 2, (inliers, 2)), rng.uniform(4, 8, inliers)]
+    R = np.array([[np.cos(0.2), 0, np.sin(0.2)], [0, 1, 0], [-np.sin(0.2), 0, np.cos(0.2)]])
+    x0, _ = cam.project(X)
+    x1, _ = cam.project(X @ R.T + np.array([-1.0, 0.1, 0.2]))
+    kp0 = np.r_[x0, rng.uniform(0, [639, 479], (outliers, 2))]
+    kp1 = np.r_[x1, rng.uniform(0, [639, 479], (outliers, 2))]
+    m = np.stack([np.arange(len(kp0)), np.arange(len(kp1))], 1)
+    write_database(path, {1: (cam, False)}, [(1, "a.png", 1), (2, "b.png", 1)], {1: kp0, 2: kp1}, {(1, 2): m})
+
+
+def test_verification_finds_the_geometry_and_obeys_the_trial_cap(tmp_path):
+    from dfsfm.sfm.colmap import verify_matches
+
+    counts = {}
+    for trials in (10000, 3):
+        db = tmp_path / f"{trials}.db"
+        _two_view_database(db)
+        assert verify_matches(db, [("a.png", "b.png")], 2.0, min_num_inliers=15, max_num_trials=trials) == []
+        counts[trials] = {(a, b): n for a, b, n in verified_pair_counts(db)}.get(("a.png", "b.png"), 0)
+    assert counts[10000] >= 58  # the 60 true matches (and perhaps a chance outlier or two)
+    assert counts[3] < counts[10000]  # three samples rarely hit five of 30 % inliers

@@ -166,9 +166,11 @@ def write_database(db_path: str | Path, cameras: dict[int, tuple[Camera, bool]],
 
 
 def two_view_options(ransac_max_error: float, min_num_inliers: int = 15, min_inlier_ratio: float = 0.0,
-                     seed: int = 0) -> pycolmap.TwoViewGeometryOptions:
+                     seed: int = 0, max_num_trials: int = 10000) -> pycolmap.TwoViewGeometryOptions:
     opts = pycolmap.TwoViewGeometryOptions()
     opts.ransac.max_error = float(ransac_max_error)
+    opts.ransac.max_num_trials = int(max_num_trials)
+    opts.ransac.min_num_trials = min(opts.ransac.min_num_trials, int(max_num_trials))
     opts.min_num_inliers = int(min_num_inliers)
     opts.min_inlier_ratio = float(min_inlier_ratio)
     opts.ransac.random_seed = int(seed)
@@ -177,16 +179,18 @@ def two_view_options(ransac_max_error: float, min_num_inliers: int = 15, min_inl
 
 def verify_matches(db_path: str | Path, pairs: list[tuple[str, str]], ransac_max_error: float,
                    min_num_inliers: int = 15, min_inlier_ratio: float = 0.0, seed: int = 0,
-                   num_threads: int = 1, progress: bool = False) -> list[tuple[str, str, str]]:
+                   num_threads: int = 1, progress: bool = False,
+                   max_num_trials: int = 10000) -> list[tuple[str, str, str]]:
     """Geometric verification (RANSAC on F / E / H, COLMAP's two-view estimator) of the raw matches
     of `pairs` in the database; writes each pair's two-view geometry as `pycolmap.verify_matches`
     does (the same inliers), but from the names in memory: image names may hold spaces or any
     character, which COLMAP's pairs text file cannot carry. Pairs are estimated on `num_threads`
     threads (pycolmap releases the GIL; each pair's RANSAC is seeded, so the result does not depend
     on the thread count). A pair whose estimate raises (odd data) stays unverified; returns those
-    as (name0, name1, error message).
+    as (name0, name1, error message). `max_num_trials` caps each RANSAC (COLMAP's 10,000): a pair of
+    views that do not overlap, whose few chance inliers never end the sampling early, costs all of them.
     """
-    opts = two_view_options(ransac_max_error, min_num_inliers, min_inlier_ratio, seed)
+    opts = two_view_options(ransac_max_error, min_num_inliers, min_inlier_ratio, seed, max_num_trials)
     with pycolmap.Database.open(str(db_path)) as db:
         images = {im.name: im for im in db.read_all_images()}
         cameras = {im.image_id: db.read_camera(im.camera_id) for im in images.values()}
