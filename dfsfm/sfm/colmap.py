@@ -555,8 +555,8 @@ def bundle_adjust(rec: pycolmap.Reconstruction, refine_poses: bool = True, refin
         config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
     summary = pycolmap.create_default_bundle_adjuster(o, config, rec).solve()
     rec.update_point_3d_errors()
-    steps = summary.ceres_summary
-    return int(steps.num_successful_steps + steps.num_unsuccessful_steps)
+    steps = getattr(summary, "ceres_summary", None)  # absent when there was nothing to adjust
+    return 0 if steps is None else max(0, int(steps.num_successful_steps + steps.num_unsuccessful_steps))
 
 
 class TopologyAdjuster:
