@@ -54,12 +54,17 @@ def test_evaluate_tiny_synthetic(tiny):
     # the metric per refinement iteration: the coarse model, then each iteration; the last is the model
     assert [it["iteration"] for it in row["per_iteration"]] == [0, 1, 2]
     assert row["per_iteration"][-1]["auc"] == auc
+    # the models' tracks against the scene's depth maps, per iteration
+    obs = [it["observations"] for it in row["per_iteration"]]
+    assert all(o["queries"] > 0 and 0 <= o["wrong"] <= 1 for o in obs)
+    assert obs[-1]["median_px"] < obs[0]["median_px"]  # refinement brings tracks closer to the truth
     report = base / "report"
     scene = json.loads((report / "scenes" / "dfsfm" / "textured.json").read_text())
     assert scene["auc"] == auc and scene["run_dir"] == row["run_dir"]
     md = (report / "summary.md").read_text()
     assert "| dfsfm | 1 | 0 |" in md and "AUC@5°" in md and "acc@0.5%" in md and "focal err. %" in md
     assert "per refinement iteration" in md and "| dfsfm | 2 |" in md
+    assert "tracks against true depth" in md and "| textured | dfsfm | 2 |" in md
     assert (report / "auc_vs_iteration.png").stat().st_size > 1000
     rows = list(csv.reader((report / "per_scene.csv").open()))
     assert rows[0][:3] == ["method", "scene", "bag"] and len(rows) == 2

@@ -343,3 +343,47 @@ def test_checkpoints_never_run_code(tmp_path):
         load_refiner(plain, option="refine.ckpt")
     assert not marker.exists()
     load_refiner(None)  # the shipped checkpoint is plain tensors and containers
+
+
+def test_model_tracks_against_true_depth(scene, coarse):
+    """`dfsfm.eval.observations`: the true correspondences agree with the scene's own ground-truth
+    tracks; keypoints moved onto them score 0 px, and a known shift scores that shift."""
+    from dfsfm.data.scene import read_scene
+    from dfsfm.data.synthetic import depth_at, read_depth_h5
+    from dfsfm.eval.observations import (WRONG_PX, observation_errors, observation_ground_truth,
+                                         observation_stats)
+
+    _, cdir = coarse
+    sc = read_scene(scene)
+    poses = {v.name: v.cam_from_world for v in sc.views}
+    Ks = {v.name: v.K for v in sc.views}
+    depths = {v.name: read_depth_h5(scene / "depths" / f"{v.stem}.h5") for v in sc.views}
+    rec = colmap.read_reconstruction(cdir / "coarse")
+    obs, gt = observation_ground_truth(rec, poses, Ks, depths)
+    has = np.isfinite(gt[:, 0])
+    assert has.mean() > 0.3
+    stats = observation_stats(np.linalg.norm(obs.xy - gt, axis=1))
+    assert stats["wrong"] < 0.1 and 1.0 < stats["median_px"] < WRONG_PX  # quantized (r = 4), mostly right
+
+    # the same correspondence with plain matrices: x_b ~ K_b (R_b R_a^T (z K_a^-1 x_a - t_a) + t_b)
+    names = [rec.images[int(i)].name for i in obs.image_id]
+    checked = 0
+    for k in np.flatnonzero(has)[:40]:
+        r = next(i for i in np.flatnonzero(obs.point_id == obs.point_id[k]) if not has[i])
+        a, b = poses[names[r]], poses[names[k]]
+        z = depth_at(depths[names[r]], obs.xy[r][None])[0]
+        X = a.R.T @ (z * np.linalg.solve(Ks[names[r]], [*obs.xy[r], 1.0]) - a.t)
+        x = Ks[names[k]] @ (b.R @ X + b.t)
+        if np.linalg.norm(x[:2] / x[2] - gt[k]) < 1e-6:
+            checked += 1
+    assert checked >= 20  # the first observation without a ground truth may be a hidden query, not the reference
+
+    moved = obs.xy.copy()
+    moved[has] = gt[has]
+    colmap.set_keypoints(rec, obs.image_id, obs.point2D_idx, moved)
+    err = observation_errors(rec, poses, Ks, depths)
+    assert np.nanmax(err) < 1e-3 and np.isfinite(err).sum() == has.sum()
+    moved[has] += [1.5, -2.0]
+    colmap.set_keypoints(rec, obs.image_id, obs.point2D_idx, moved)
+    err = observation_errors(rec, poses, Ks, depths)
+    np.testing.assert_allclose(err[np.isfinite(err)], 2.5, atol=1e-3)

@@ -92,11 +92,18 @@ class EvalUnit:
     gt_cloud: GTCloud | None = None
     tri_thresholds: list[float] = field(default_factory=list)
     tri_relative: bool = False  # thresholds are fractions of the GT cloud's bounding-box diagonal
+    depths: dict[str, Path] | None = None  # name -> z-depth map (.h5): the models' tracks are checked against it
 
     @property
     def id(self) -> str:
         """`scene` or `scene/bag`: unique within a dataset, used in output paths."""
         return self.scene if self.bag is None else f"{self.scene}/{self.bag}"
+
+
+def depth_maps(scene) -> dict[str, Path] | None:
+    """`depths/<stem>.h5` of every view of a scene folder (the synthetic scenes' layout), or None."""
+    paths = {v.name: scene.root / "depths" / f"{v.stem}.h5" for v in scene.views}
+    return paths if paths and all(p.is_file() for p in paths.values()) else None
 
 
 # ---- bags ----------------------------------------------------------------------------------------
@@ -206,7 +213,8 @@ def _units_from_bags(base: EvalUnit, bags_cfg, scene_root: Path) -> list[EvalUni
                               {n: base.image_paths[n] for n in names},
                               {n: base.gt_poses[n] for n in names},
                               None if base.intrinsics is None else {n: base.intrinsics[n] for n in names},
-                              base.gt_cloud, base.tri_thresholds, base.tri_relative))
+                              base.gt_cloud, base.tri_thresholds, base.tri_relative,
+                              None if base.depths is None else {n: base.depths[n] for n in names}))
     return units
 
 
@@ -264,7 +272,8 @@ def read_scene_folders(cfg: DictConfig) -> list[EvalUnit]:
         base = EvalUnit(d.name, None, scene.names, {v.name: v.image_path for v in scene.views},
                         {v.name: v.cam_from_world for v in scene.views},
                         {v.name: v.K for v in scene.views} if scene.has_intrinsics else None,
-                        gt_cloud, list(tri.get("thresholds") or []), bool(tri.get("relative", False)))
+                        gt_cloud, list(tri.get("thresholds") or []), bool(tri.get("relative", False)),
+                        depth_maps(scene) if scene.has_intrinsics else None)
         units += _units_from_bags(base, cfg.get("bags"), d)
     return units
 
@@ -432,7 +441,7 @@ def synthetic_scenes(cfg: DictConfig, progress: bool = True) -> list[EvalUnit]:
         base = EvalUnit(str(name), None, scene.names, {v.name: v.image_path for v in scene.views},
                         {v.name: v.cam_from_world for v in scene.views}, {v.name: v.K for v in scene.views},
                         GTCloud([(ply, np.eye(4))], tri.get("max_gt_points")) if ply.is_file() else None,
-                        list(tri.get("thresholds") or []), bool(tri.get("relative", False)))
+                        list(tri.get("thresholds") or []), bool(tri.get("relative", False)), depth_maps(scene))
         units += _units_from_bags(base, cfg.get("bags"), root)
     return units
 

@@ -102,6 +102,28 @@ def iteration_table(results: dict) -> list[list[str]]:
     return table
 
 
+def observation_table(results: dict) -> list[list[str]]:
+    """Per run and refinement iteration, the model's tracks against true depth
+    (`dfsfm.eval.observations`; empty when no scene has depth maps)."""
+    from .observations import WRONG_PX
+
+    rows = [["scene", "method", "iteration", "queries", f"wrong (> {WRONG_PX:g} px)", "median px (right ones)",
+             "<1px", "<2px"]]
+
+    def pct(v):
+        return "-" if v is None else f"{100 * v:.1f}%"
+
+    for r in units_in_order(results):
+        for it in r.get("per_iteration", []):
+            o = it.get("observations")
+            if o is None:
+                continue
+            med = "-" if o["median_px"] is None else f"{o['median_px']:.2f}"
+            rows.append([r["id"], r["method"], str(it["iteration"]), str(o["queries"]), pct(o["wrong"]), med,
+                         pct(o["within_1px"]), pct(o["within_2px"])])
+    return rows if len(rows) > 1 else []
+
+
 def units_in_order(results: dict) -> list[dict]:
     """The runs by scene, then in the order of the methods."""
     return sorted(results["units"], key=lambda r: (r["id"], list(results["summary"]).index(r["method"])))
@@ -243,6 +265,10 @@ def write_report(results: dict, folder: Path, plots: bool = True, html: bool = T
     if it:
         md += "\n## per refinement iteration (0: coarse)\n\n" + markdown(it) + "\n"
     md += "\n## per scene\n\n" + markdown(units) + "\n"
+    obs = observation_table(results)
+    if obs:
+        md += ("\n## the models' tracks against true depth (query observations vs the reference's true "
+               "correspondence)\n\n" + markdown(obs) + "\n")
     for name, text in (("summary.md", md), ("summary.csv", _csv(summ)), ("per_scene.csv", per_unit_csv(results))):
         atomic_write_text(folder / name, text)
         files[name] = str(folder / name)

@@ -1,0 +1,117 @@
+"""How right a model's own feature tracks are, against ground-truth depth (synthetic scenes).
+
+Pose AUC says how good the cameras came out; it does not say why. Where depth maps exist (the
+synthetic scenes' ``depths/<stem>.h5``), every track of a model can be checked directly: its
+reference observation (the view of median depth / focal, as refinement picks it) is back-projected
+with the true depth and pose and projected into the track's other views; the distance of each
+query observation to that projection is its error. A query is left out where the true point is
+hidden in its view (the projected depth disagrees with that view's depth map by more than 1 %) or
+where the reference lies on a depth discontinuity (its 4 x 4 depth neighbourhood spans more than
+2 %). Errors are in the stored image's pixels.
+
+An error above `WRONG_PX` (12 px) is a wrong match: r = 8 snapping moves each of the two
+observations by at most 4 sqrt(2) ~ 5.7 px, so a right match is never that far off.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+WRONG_PX = 12.0
+_DEPTH_SPREAD = 0.02  # reference depth neighbourhood: max / min above 1 + this is a discontinuity
+_VISIBLE_TOLERANCE = 0.01  # relative depth disagreement that marks a query's true point hidden
+
+
+def _depth_and_smooth(depth: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear depth at `xy (N, 2)` and whether its 4 x 4 neighbourhood is valid and smooth."""
+    from ..data.synthetic import depth_at
+
+    z = depth_at(depth, xy)
+    h, w = depth.shape
+    x0 = np.clip(np.floor(xy[:, 0]).astype(int), 1, w - 3)
+    y0 = np.clip(np.floor(xy[:, 1]).astype(int), 1, h - 3)
+    block = np.stack([depth[y0 + a, x0 + b] for a in (-1, 0, 1, 2) for b in (-1, 0, 1, 2)], 1)
+    lo, hi = block.min(1), block.max(1)
+    smooth = (lo > 0) & (hi <= lo * (1 + _DEPTH_SPREAD)) & (z > 0)
+    return z, smooth
+
+
+def observation_ground_truth(rec, poses: dict, intrinsics: dict, depths: dict[str, np.ndarray]):
+    """`(observations, gt)`: `dfsfm.sfm.colmap.track_observations(rec)` of reconstruction `rec`
+    (pycolmap) and the true location `(N, 2)` of each query observation (the projection of its
+    reference's true 3D point); NaN for references and for queries without a ground truth.
+    `poses`, `intrinsics`, `depths`: image name -> true cam_from_world `Pose`, (3, 3) K, z-depth map."""
+    from ..geometry import Camera
+    from ..sfm import colmap
+    from ..sfm.refinement import select_references, track_starts
+
+    obs = colmap.track_observations(rec)
+    gt = np.full((len(obs.xy), 2), np.nan)
+    if len(obs.xy) == 0:
+        return obs, gt
+    starts = track_starts(obs.point_id)
+    refs = select_references(obs.depth / obs.focal, starts, "median")
+    track = np.repeat(np.arange(len(refs)), np.diff(starts))
+    names = {int(i): rec.images[i].name for i in rec.images}
+    cams = {n: Camera.from_K(intrinsics[n], *depths[n].shape[::-1]) for n in names.values()}
+    world = np.full((len(refs), 3), np.nan)
+    for iid in np.unique(obs.image_id[refs]):
+        n = names[int(iid)]
+        sel = np.flatnonzero(obs.image_id[refs] == iid)
+        xy = obs.xy[refs[sel]]
+        z, smooth = _depth_and_smooth(depths[n], xy)
+        pts = poses[n].inv().transform(cams[n].unproject(xy, np.where(smooth, z, 1.0)))
+        world[sel] = np.where(smooth[:, None], pts, np.nan)
+    for iid in np.unique(obs.image_id):
+        n = names[int(iid)]
+        sel = np.flatnonzero(obs.image_id == iid)
+        pc = poses[n].transform(np.nan_to_num(world[track[sel]]))
+        uv, front = cams[n].project(pc)
+        z = _depth_and_smooth(depths[n], np.nan_to_num(uv))[0]
+        seen = (np.isfinite(world[track[sel]]).all(1) & front & (z > 0)
+                & (np.abs(z - pc[:, 2]) < _VISIBLE_TOLERANCE * pc[:, 2]))
+        gt[sel] = np.where(seen[:, None], uv, np.nan)
+    gt[refs] = np.nan
+    return obs, gt
+
+
+def observation_errors(rec, poses: dict, intrinsics: dict, depths: dict[str, np.ndarray]) -> np.ndarray:
+    """Error `(N,)` in pixels of every observation of `rec` to `observation_ground_truth`, in the
+    order of `track_observations`; NaN for references and for queries without a ground truth."""
+    obs, gt = observation_ground_truth(rec, poses, intrinsics, depths)
+    return np.linalg.norm(obs.xy - gt, axis=1)
+
+
+def observation_stats(err: np.ndarray) -> dict:
+    """Summary of `observation_errors`: queries with a ground truth, median px, fractions within
+    1 / 2 px and wrong (beyond `WRONG_PX`); the median and 1 / 2 px fractions over the right ones."""
+    e = err[np.isfinite(err)]
+    if len(e) == 0:
+        return {"queries": 0, "wrong": None, "median_px": None, "within_1px": None, "within_2px": None}
+    right = e[e <= WRONG_PX]
+    out = {"queries": int(len(e)), "wrong": float((e > WRONG_PX).mean())}
+    if len(right):
+        out.update(median_px=float(np.median(right)), within_1px=float((right < 1).mean()),
+                   within_2px=float((right < 2).mean()))
+    else:
+        out.update(median_px=None, within_1px=None, within_2px=None)
+    return out
+
+
+def model_observation_stats(model_dir: str | Path, poses: dict, intrinsics: dict,
+                            depth_paths: dict[str, Path]) -> dict:
+    """`observation_stats` of the COLMAP model in `model_dir`; depth maps read from `depth_paths`
+    (image name -> ``.h5``) as needed."""
+    from ..data.synthetic import read_depth_h5
+    from ..sfm import colmap
+
+    rec = colmap.read_reconstruction(model_dir)
+    names = [rec.images[i].name for i in rec.images]
+    depths = {n: read_depth_h5(depth_paths[n]) for n in names}
+    return observation_stats(observation_errors(rec, poses, intrinsics, depths))
+
+
+__all__ = ["WRONG_PX", "model_observation_stats", "observation_errors", "observation_ground_truth",
+           "observation_stats"]
