@@ -76,7 +76,7 @@ refine:                 # iterative refinement: multi-view track refinement + bu
   ba_max_iterations: 100
   ba_function_tolerance: 1.0e-6  # BA stops when an iteration lowers the cost by less than this fraction (0: COLMAP's, all ba_max_iterations)
   max_edge: 1024        # refiner features at most this many pixels on the longest side (0: full size)
-  chunk_observations: 16384  # observations whose feature patches are held in memory at once
+  chunk_observations: 16384  # observations refined per chunk (the feature maps of their images are held at once)
   feature_memory_mb: 4096   # the refiner's feature maps kept (float16) for later chunks and iterations
   precision: float32    # the refiner's image features: float32 | bfloat16 (autocast: DISK's features ~1.4x faster on a CPU with AMX, 0.001-0.008 px less accurate on real tracks)
   batch_tracks: 128     # track segments per refiner forward pass (memory: ~3 MB per segment of 16 views)
