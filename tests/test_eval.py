@@ -55,6 +55,8 @@ def test_evaluate_tiny_synthetic(tiny):
     assert [it["iteration"] for it in row["per_iteration"]] == [0, 1, 2]
     assert row["per_iteration"][-1]["auc"] == auc
     # the models' tracks against the scene's depth maps, per iteration
+    rep = [it["true_camera_reprojection"] for it in row["per_iteration"]]
+    assert rep[-1]["median_px"] < rep[0]["median_px"]  # and with the true cameras, more consistent
     obs = [it["observations"] for it in row["per_iteration"]]
     assert all(o["queries"] > 0 and 0 <= o["wrong"] <= 1 for o in obs)
     assert obs[-1]["median_px"] < obs[0]["median_px"]  # refinement brings tracks closer to the truth
@@ -65,6 +67,7 @@ def test_evaluate_tiny_synthetic(tiny):
     assert "| dfsfm | 1 | 0 |" in md and "AUC@5°" in md and "acc@0.5%" in md and "focal err. %" in md
     assert "per refinement iteration" in md and "| dfsfm | 2 |" in md
     assert "tracks against true depth" in md and "| textured | dfsfm | 2 |" in md
+    assert "triangulated with the true cameras" in md
     assert (report / "auc_vs_iteration.png").stat().st_size > 1000
     rows = list(csv.reader((report / "per_scene.csv").open()))
     assert rows[0][:3] == ["method", "scene", "bag"] and len(rows) == 2

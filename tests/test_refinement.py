@@ -387,3 +387,32 @@ def test_model_tracks_against_true_depth(scene, coarse):
     colmap.set_keypoints(rec, obs.image_id, obs.point2D_idx, moved)
     err = observation_errors(rec, poses, Ks, depths)
     np.testing.assert_allclose(err[np.isfinite(err)], 2.5, atol=1e-3)
+
+
+def test_model_tracks_against_the_true_cameras(scene, coarse):
+    """`true_camera_reprojection`: tracks moved onto the projections of points seen by the true
+    cameras reproject exactly; the coarse (quantized) tracks do not."""
+    from dfsfm.data.scene import read_scene
+    from dfsfm.eval.observations import reprojection_stats, true_camera_reprojection
+    from dfsfm.geometry.triangulation import triangulate_dlt
+    from dfsfm.sfm.refinement import track_starts
+
+    _, cdir = coarse
+    sc = read_scene(scene)
+    poses = {v.name: v.cam_from_world for v in sc.views}
+    Ks = {v.name: v.K for v in sc.views}
+    rec = colmap.read_reconstruction(cdir / "coarse")
+    before = reprojection_stats(true_camera_reprojection(rec, poses, Ks))
+    assert before["observations"] > 100 and 0.2 < before["median_px"] < 4  # r = 4 cells
+
+    obs = colmap.track_observations(rec)
+    P = np.stack([Ks[rec.images[int(i)].name] @ poses[rec.images[int(i)].name].matrix34() for i in obs.image_id])
+    starts = track_starts(obs.point_id)
+    exact = obs.xy.copy()
+    for a, b in zip(starts[:-1], starts[1:]):
+        X = np.append(triangulate_dlt(P[a:b], obs.xy[a:b]), 1.0)
+        uv = P[a:b] @ X
+        exact[a:b] = uv[:, :2] / uv[:, 2:]
+    colmap.set_keypoints(rec, obs.image_id, obs.point2D_idx, exact)
+    after = true_camera_reprojection(rec, poses, Ks)
+    assert np.nanmax(after) < 1e-4

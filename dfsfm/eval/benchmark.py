@@ -186,12 +186,15 @@ def unit_metrics(unit: EvalUnit, result: RunResult, auc_thresholds, gt_cache: di
             e = pairwise_pose_errors(unit.gt_poses, registered(read_model(result.run_dir / folder)))
             iters.append({"iteration": k, "auc": {str(t): v for t, v in pose_auc(e["max"], auc_thresholds).items()}})
         iters.append({"iteration": len(folders) - 1, "auc": out["auc"]})  # the last is the final model
-        if unit.depths is not None and unit.intrinsics is not None:  # the tracks against true depth
-            from .observations import model_observation_stats
+        if unit.intrinsics is not None:  # the model's tracks against the true cameras (and depth)
+            from .observations import model_observation_stats, model_reprojection_stats
 
             for it, folder in zip(iters, folders[:-1] + [final]):
-                it["observations"] = model_observation_stats(result.run_dir / folder, unit.gt_poses,
-                                                              unit.intrinsics, unit.depths)
+                it["true_camera_reprojection"] = model_reprojection_stats(result.run_dir / folder, unit.gt_poses,
+                                                                          unit.intrinsics)
+                if unit.depths is not None:
+                    it["observations"] = model_observation_stats(result.run_dir / folder, unit.gt_poses,
+                                                                  unit.intrinsics, unit.depths)
     out["per_iteration"] = iters
     stages = (result.summary or {}).get("stages", {})
     out["seconds"] = {k: float(v["seconds"]) for k, v in stages.items()}

@@ -11,6 +11,11 @@ where the reference lies on a depth discontinuity (its 4 x 4 depth neighbourhood
 
 An error above `WRONG_PX` (12 px) is a wrong match: r = 8 snapping moves each of the two
 observations by at most 4 sqrt(2) ~ 5.7 px, so a right match is never that far off.
+
+Where only true cameras exist (any scene folder with ``poses/`` and ``intrins/``),
+`true_camera_reprojection` measures how well a model's tracks agree with them: each track is
+triangulated (DLT) with the true cameras and its observations' reprojection errors are taken — the
+real-track benchmark's `all_perturbed` consistency, on the model's own tracks.
 """
 
 from __future__ import annotations
@@ -84,6 +89,40 @@ def observation_errors(rec, poses: dict, intrinsics: dict, depths: dict[str, np.
     return np.linalg.norm(obs.xy - gt, axis=1)
 
 
+def true_camera_reprojection(rec, poses: dict, intrinsics: dict) -> np.ndarray:
+    """Reprojection error `(N,)` (px) of every observation of `rec`, in the order of
+    `track_observations`, after triangulating its track with the true cameras K [R | t]."""
+    from ..geometry.triangulation import track_reprojection_errors
+    from ..sfm import colmap
+    from ..sfm.refinement import track_starts
+
+    obs = colmap.track_observations(rec)
+    if len(obs.xy) == 0:
+        return np.zeros(0)
+    P = {}
+    for iid in np.unique(obs.image_id):
+        n = rec.images[int(iid)].name
+        P[int(iid)] = np.asarray(intrinsics[n], np.float64) @ poses[n].matrix34()
+    return track_reprojection_errors(np.stack([P[int(i)] for i in obs.image_id]), obs.xy,
+                                     track_starts(obs.point_id))
+
+
+def reprojection_stats(err: np.ndarray) -> dict:
+    """Observations, median px and fractions within 0.5 / 1 px of `true_camera_reprojection`."""
+    e = err[np.isfinite(err)]
+    if len(e) == 0:
+        return {"observations": 0, "median_px": None, "within_0.5px": None, "within_1px": None}
+    return {"observations": int(len(e)), "median_px": float(np.median(e)),
+            "within_0.5px": float((e < 0.5).mean()), "within_1px": float((e < 1).mean())}
+
+
+def model_reprojection_stats(model_dir: str | Path, poses: dict, intrinsics: dict) -> dict:
+    """`reprojection_stats` of the COLMAP model in `model_dir` against the true cameras."""
+    from ..sfm import colmap
+
+    return reprojection_stats(true_camera_reprojection(colmap.read_reconstruction(model_dir), poses, intrinsics))
+
+
 def observation_stats(err: np.ndarray) -> dict:
     """Summary of `observation_errors`: queries with a ground truth, median px, fractions within
     1 / 2 px and wrong (beyond `WRONG_PX`); the median and 1 / 2 px fractions over the right ones."""
@@ -113,5 +152,5 @@ def model_observation_stats(model_dir: str | Path, poses: dict, intrinsics: dict
     return observation_stats(observation_errors(rec, poses, intrinsics, depths))
 
 
-__all__ = ["WRONG_PX", "model_observation_stats", "observation_errors", "observation_ground_truth",
-           "observation_stats"]
+__all__ = ["WRONG_PX", "model_observation_stats", "model_reprojection_stats", "observation_errors",
+           "observation_ground_truth", "observation_stats", "reprojection_stats", "true_camera_reprojection"]

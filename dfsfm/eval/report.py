@@ -124,6 +124,20 @@ def observation_table(results: dict) -> list[list[str]]:
     return rows if len(rows) > 1 else []
 
 
+def reprojection_table(results: dict) -> list[list[str]]:
+    """Per run and refinement iteration, the reprojection error of the model's tracks triangulated
+    with the true cameras (`dfsfm.eval.observations.true_camera_reprojection`; empty without them)."""
+    rows = [["scene", "method", "iteration", "observations", "median px", "<0.5px", "<1px"]]
+    for r in units_in_order(results):
+        for it in r.get("per_iteration", []):
+            o = it.get("true_camera_reprojection")
+            if not o or not o["observations"]:
+                continue
+            rows.append([r["id"], r["method"], str(it["iteration"]), str(o["observations"]),
+                         f"{o['median_px']:.3f}", f"{100 * o['within_0.5px']:.1f}%", f"{100 * o['within_1px']:.1f}%"])
+    return rows if len(rows) > 1 else []
+
+
 def units_in_order(results: dict) -> list[dict]:
     """The runs by scene, then in the order of the methods."""
     return sorted(results["units"], key=lambda r: (r["id"], list(results["summary"]).index(r["method"])))
@@ -265,6 +279,10 @@ def write_report(results: dict, folder: Path, plots: bool = True, html: bool = T
     if it:
         md += "\n## per refinement iteration (0: coarse)\n\n" + markdown(it) + "\n"
     md += "\n## per scene\n\n" + markdown(units) + "\n"
+    rep = reprojection_table(results)
+    if rep:
+        md += ("\n## the models' tracks triangulated with the true cameras (reprojection error)\n\n"
+               + markdown(rep) + "\n")
     obs = observation_table(results)
     if obs:
         md += ("\n## the models' tracks against true depth (query observations vs the reference's true "

@@ -146,20 +146,10 @@ def track_segments(rt, max_views: int = 16):
 def triangulated_reprojection(rt, xy: np.ndarray) -> np.ndarray:
     """Each observation's distance to the projection of its track triangulated (DLT) from `xy (M, 2)`
     with the ground-truth cameras."""
-    from ..geometry.triangulation import triangulate_dlt
+    from ..geometry.triangulation import track_reprojection_errors
 
     P = np.einsum("nij,njk->nik", rt.K, rt.poses[:, :3, :])  # (I, 3, 4)
-    err = np.empty(len(xy))
-    lengths = np.diff(rt.track_start)
-    for n in np.unique(lengths):  # tracks of one length at a time, batched
-        tracks = np.flatnonzero(lengths == n)
-        idx = rt.track_start[tracks][:, None] + np.arange(n)  # (T_n, n)
-        X = triangulate_dlt(P[rt.obs_image[idx]], xy[idx])  # (T_n, 3)
-        Xh = np.concatenate([X, np.ones((len(X), 1))], -1)
-        proj = np.einsum("tnij,tj->tni", P[rt.obs_image[idx]], Xh)
-        uv = proj[..., :2] / proj[..., 2:3]
-        err[idx] = np.linalg.norm(uv - xy[idx], axis=-1)
-    return err
+    return track_reprojection_errors(P[rt.obs_image], xy, rt.track_start)
 
 
 def refine_real(net, rt, locations: np.ndarray, segments, progress: bool = False,

@@ -43,6 +43,20 @@ def triangulate_dlt(P: Array, x: Array, weights: Array | None = None) -> Array:
     return Xh[..., :3] / Xh[..., 3:4]
 
 
+def track_reprojection_errors(P: np.ndarray, xy: np.ndarray, track_start: np.ndarray) -> np.ndarray:
+    """Each observation's distance to the projection of its track triangulated (DLT) with the
+    cameras `P (M, 3, 4)` (one per observation); tracks are rows `track_start[t]:track_start[t + 1]`
+    of the observations `xy (M, 2)`, batched by length."""
+    err = np.full(len(xy), np.nan)
+    lengths = np.diff(track_start)
+    for n in np.unique(lengths[lengths >= 2]):
+        idx = track_start[:-1][lengths == n][:, None] + np.arange(n)  # (T_n, n)
+        X = triangulate_dlt(P[idx], xy[idx])  # (T_n, 3)
+        proj = np.einsum("tnij,tj->tni", P[idx], np.concatenate([X, np.ones((len(X), 1))], -1))
+        err[idx] = np.linalg.norm(proj[..., :2] / proj[..., 2:3] - xy[idx], axis=-1)
+    return err
+
+
 def triangulate_views(cameras: list[Camera], poses: Pose, pixels: Array,
                       visible: Array | None = None) -> Array:
     """Triangulate tracks seen by V calibrated views.
