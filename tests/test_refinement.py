@@ -160,6 +160,25 @@ def test_refinement_lowers_reprojection_and_pose_error(scene, coarse, tmp_path):
         assert (tmp_path / "refined" / f"refined_iter{h['iteration']}" / "points3D.bin").is_file()
     assert (tmp_path / "refined" / "refined.ply").is_file()
     assert summary["mode"] == "refine_model"
+    # the orientation estimate runs on the model's co-visible pairs (an upright scene: no turn)
+    assert summary["orientation"] == {"mode": "auto", "turned_deg": {}}
+    assert summary["stages"]["orientation"]["seconds"] > 0
+
+
+def test_covisible_pairs_of_a_model(coarse):
+    from dfsfm.sfm.pipeline import covisible_pairs
+
+    _, cdir = coarse
+    rec = colmap.read_reconstruction(cdir / "coarse")
+    pairs = covisible_pairs(rec, min_shared=1)
+    shared = {}
+    for p in rec.points3D.values():
+        names = sorted({rec.images[e.image_id].name for e in p.track.elements})
+        for i, a in enumerate(names):
+            for b in names[i + 1:]:
+                shared[a, b] = shared.get((a, b), 0) + 1
+    assert {tuple(sorted(p)) for p in pairs} == set(shared)
+    assert len(covisible_pairs(rec, min_shared=10 ** 6)) == 0
 
 
 def test_topology_adjustment_restores_removed_observations(coarse):

@@ -474,9 +474,17 @@ def _run_sfm(cfg: DictConfig, out: Path, known_poses: bool, progress: bool) -> d
     log.info("%d images in %s", len(images.names), images.image_dir)
     scene_root = images.image_dir.parent if images.image_dir.name == "images" else None
     if cfg.refine.input_model is not None:
-        ranked, db_path, turns = [read_input_model(cfg, images)], cfg.refine.database, {}
+        ranked, db_path = [read_input_model(cfg, images)], cfg.refine.database
         summary.update({"mode": "refine_model", "matcher": "input model", "pairs": 0, "verified_pairs": 0,
                         "cameras": {"count": len(ranked[0].cameras), "mode": "input model"}})
+        from .orientation import OrientationSettings, estimate_rotations
+
+        with stages.stage("orientation"):  # the refiner compares upright patches, as in the full pipeline
+            orientation = estimate_rotations([ranked[0].images[i].name for i in ranked[0].reg_image_ids()],
+                                             images.load, covisible_pairs(ranked[0]),
+                                             OrientationSettings.from_config(cfg.orientation), progress)
+        turns = {n: r for n, r in orientation.rotations.items() if r}
+        summary["orientation"] = {"mode": cfg.orientation.mode, "turned_deg": {n: 90 * r for n, r in turns.items()}}
     else:
         ranked, db_path, turns = coarse_sfm(cfg, images, out, stages, summary, progress)
         summary["mode"] = "known_poses" if known_poses else "full"
@@ -553,6 +561,17 @@ def _finish(cfg: DictConfig, out: Path, summary: dict, images: ImageSet, net=Non
             log.warning("report.html was not written: %s: %s", type(e).__name__, e)
             log.debug("report traceback", exc_info=True)
     _atomic_write_json(out / "summary.json", summary)
+
+
+def covisible_pairs(rec, min_shared: int = 15) -> list[tuple[str, str]]:
+    """Image pairs of a reconstruction that share at least `min_shared` 3D points (by name)."""
+    from collections import Counter
+
+    shared = Counter()
+    for p in rec.points3D.values():
+        ids = sorted({int(e.image_id) for e in p.track.elements})
+        shared.update((a, b) for k, a in enumerate(ids) for b in ids[k + 1:])
+    return [(rec.images[a].name, rec.images[b].name) for (a, b), n in sorted(shared.items()) if n >= min_shared]
 
 
 def read_input_model(cfg: DictConfig, images: ImageSet):
