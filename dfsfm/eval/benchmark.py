@@ -187,14 +187,11 @@ def unit_metrics(unit: EvalUnit, result: RunResult, auc_thresholds, gt_cache: di
             iters.append({"iteration": k, "auc": {str(t): v for t, v in pose_auc(e["max"], auc_thresholds).items()}})
         iters.append({"iteration": len(folders) - 1, "auc": out["auc"]})  # the last is the final model
         if unit.intrinsics is not None:  # the model's tracks against the true cameras (and depth)
-            from .observations import model_observation_stats, model_reprojection_stats
+            from .observations import model_track_checks, read_depths
 
+            depths = read_depths(unit.depths) if unit.depths is not None else None
             for it, folder in zip(iters, folders[:-1] + [final]):
-                it["true_camera_reprojection"] = model_reprojection_stats(result.run_dir / folder, unit.gt_poses,
-                                                                          unit.intrinsics)
-                if unit.depths is not None:
-                    it["observations"] = model_observation_stats(result.run_dir / folder, unit.gt_poses,
-                                                                  unit.intrinsics, unit.depths)
+                it.update(model_track_checks(result.run_dir / folder, unit.gt_poses, unit.intrinsics, depths))
     out["per_iteration"] = iters
     stages = (result.summary or {}).get("stages", {})
     out["seconds"] = {k: float(v["seconds"]) for k, v in stages.items()}

@@ -116,13 +116,6 @@ def reprojection_stats(err: np.ndarray) -> dict:
             "within_0.5px": float((e < 0.5).mean()), "within_1px": float((e < 1).mean())}
 
 
-def model_reprojection_stats(model_dir: str | Path, poses: dict, intrinsics: dict) -> dict:
-    """`reprojection_stats` of the COLMAP model in `model_dir` against the true cameras."""
-    from ..sfm import colmap
-
-    return reprojection_stats(true_camera_reprojection(colmap.read_reconstruction(model_dir), poses, intrinsics))
-
-
 def observation_stats(err: np.ndarray) -> dict:
     """Summary of `observation_errors`: queries with a ground truth, median px, fractions within
     1 / 2 px and wrong (beyond `WRONG_PX`); the median and 1 / 2 px fractions over the right ones."""
@@ -139,18 +132,26 @@ def observation_stats(err: np.ndarray) -> dict:
     return out
 
 
-def model_observation_stats(model_dir: str | Path, poses: dict, intrinsics: dict,
-                            depth_paths: dict[str, Path]) -> dict:
-    """`observation_stats` of the COLMAP model in `model_dir`; depth maps read from `depth_paths`
-    (image name -> ``.h5``) as needed."""
+def read_depths(depth_paths: dict[str, Path]) -> dict[str, np.ndarray]:
+    """The z-depth maps of `depth_paths` (image name -> ``.h5``)."""
     from ..data.synthetic import read_depth_h5
+
+    return {n: read_depth_h5(p) for n, p in depth_paths.items()}
+
+
+def model_track_checks(model_dir: str | Path, poses: dict, intrinsics: dict,
+                       depths: dict[str, np.ndarray] | None = None) -> dict:
+    """The COLMAP model in `model_dir` against the truth: `true_camera_reprojection` ->
+    `reprojection_stats`, and with `depths` (image name -> z-depth map) `observation_errors` ->
+    `observation_stats` under "observations"."""
     from ..sfm import colmap
 
     rec = colmap.read_reconstruction(model_dir)
-    names = [rec.images[i].name for i in rec.images]
-    depths = {n: read_depth_h5(depth_paths[n]) for n in names}
-    return observation_stats(observation_errors(rec, poses, intrinsics, depths))
+    out = {"true_camera_reprojection": reprojection_stats(true_camera_reprojection(rec, poses, intrinsics))}
+    if depths is not None:
+        out["observations"] = observation_stats(observation_errors(rec, poses, intrinsics, depths))
+    return out
 
 
-__all__ = ["WRONG_PX", "model_observation_stats", "model_reprojection_stats", "observation_errors",
-           "observation_ground_truth", "observation_stats", "reprojection_stats", "true_camera_reprojection"]
+__all__ = ["WRONG_PX", "model_track_checks", "observation_errors", "observation_ground_truth", "observation_stats",
+           "read_depths", "reprojection_stats", "true_camera_reprojection"]

@@ -241,7 +241,6 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
     models COLMAP built, best first, the database path and each image's quarter turns that make it
     upright (`dfsfm.sfm.orientation`; empty for SIFT) (the `summary` is filled in)."""
     from . import colmap
-    from .orientation import OrientationSettings, estimate_rotations
     from .quantization import build_keypoints, quantize_matches
 
     cameras, image_camera, focal_sources = build_cameras(cfg, images)
@@ -266,11 +265,7 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
             selector = instantiate(cfg.pairs)
             pairs = selector(images.names, images.load)
         summary["pairs"] = len(pairs)
-        with stages.stage("orientation"):
-            orientation = estimate_rotations(images.names, images.load, pairs,
-                                             OrientationSettings.from_config(cfg.orientation), progress)
-        turns = {n: r for n, r in orientation.rotations.items() if r}
-        summary["orientation"] = {"mode": cfg.orientation.mode, "turned_deg": {n: 90 * r for n, r in turns.items()}}
+        orientation, turns = orientation_stage(cfg, images.names, images, pairs, stages, summary, progress)
         with stages.stage("matching"):
             raw, backward, matcher = match_pairs(cfg, images, pairs, out, progress,
                                                  both_ways=bool(cfg.filters.mutual), orientation=orientation)
@@ -477,14 +472,9 @@ def _run_sfm(cfg: DictConfig, out: Path, known_poses: bool, progress: bool) -> d
         ranked, db_path = [read_input_model(cfg, images)], cfg.refine.database
         summary.update({"mode": "refine_model", "matcher": "input model", "pairs": 0, "verified_pairs": 0,
                         "cameras": {"count": len(ranked[0].cameras), "mode": "input model"}})
-        from .orientation import OrientationSettings, estimate_rotations
-
-        with stages.stage("orientation"):  # the refiner compares upright patches, as in the full pipeline
-            orientation = estimate_rotations([ranked[0].images[i].name for i in ranked[0].reg_image_ids()],
-                                             images.load, covisible_pairs(ranked[0]),
-                                             OrientationSettings.from_config(cfg.orientation), progress)
-        turns = {n: r for n, r in orientation.rotations.items() if r}
-        summary["orientation"] = {"mode": cfg.orientation.mode, "turned_deg": {n: 90 * r for n, r in turns.items()}}
+        # the refiner compares upright patches, as in the full pipeline
+        _, turns = orientation_stage(cfg, [ranked[0].images[i].name for i in ranked[0].reg_image_ids()], images,
+                                     covisible_pairs(ranked[0]), stages, summary, progress)
     else:
         ranked, db_path, turns = coarse_sfm(cfg, images, out, stages, summary, progress)
         summary["mode"] = "known_poses" if known_poses else "full"
@@ -561,6 +551,21 @@ def _finish(cfg: DictConfig, out: Path, summary: dict, images: ImageSet, net=Non
             log.warning("report.html was not written: %s: %s", type(e).__name__, e)
             log.debug("report traceback", exc_info=True)
     _atomic_write_json(out / "summary.json", summary)
+
+
+def orientation_stage(cfg: DictConfig, names: list[str], images: ImageSet, pairs, stages: StageLog, summary: dict,
+                      progress: bool):
+    """The orientation stage: each image's quarter turn from `pairs` (`dfsfm.sfm.orientation`,
+    `cfg.orientation`); returns the estimate and the turned images' quarter turns (name -> k != 0),
+    recorded in `summary["orientation"]`."""
+    from .orientation import OrientationSettings, estimate_rotations
+
+    with stages.stage("orientation"):
+        orientation = estimate_rotations(names, images.load, pairs, OrientationSettings.from_config(cfg.orientation),
+                                         progress)
+    turns = {n: r for n, r in orientation.rotations.items() if r}
+    summary["orientation"] = {"mode": cfg.orientation.mode, "turned_deg": {n: 90 * r for n, r in turns.items()}}
+    return orientation, turns
 
 
 def covisible_pairs(rec, min_shared: int = 15) -> list[tuple[str, str]]:
