@@ -409,7 +409,9 @@ def _cosine_to_candidates(cand: torch.Tensor, query: torch.Tensor, pos: torch.Te
     dot = torch.einsum("tkc,tqmc->tkqm", c, query) + torch.einsum("tkc,mc->tkm", c, pos)[:, :, None]
     sq = torch.linalg.vector_norm(query, dim=-1).square() + 2 * torch.einsum("tqmc,mc->tqm", query, pos) \
         + pos.pow(2).sum(-1)
-    return dot / sq.clamp_min(0).sqrt().clamp_min(1e-12)[:, None]
+    # clamped before the root: sqrt has an infinite slope at 0, and zero tokens (padding views, cells
+    # outside the image, with pos = 0) would turn the gradient into NaN
+    return dot / sq.clamp_min(1e-24).sqrt()[:, None]
 
 
 _OUT_OF_SEARCH = 1e6  # px^2 added to a candidate's cost per query it pushes to the patch border
