@@ -9,7 +9,9 @@ defaults:
 
 seed: 0
 output: outputs/train/${now:%Y-%m-%d_%H-%M-%S}
-ckpt_path: null
+ckpt_path: null         # resume this run (optimizer, step and all)
+init_from: null         # start from this refiner checkpoint's weights (fine-tuning; e.g. dfsfm/models/weights/refiner_disk.pt
+                        # with model.net.use_transformer=true: the transformer starts afresh, the rest as trained)
 num_threads: null
 
 callbacks:

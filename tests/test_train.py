@@ -9,7 +9,9 @@ from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 
 from dfsfm.data.megadepth import collate_bags
+from dfsfm.models.checkpoint import CheckpointError, init_weights, save_refiner
 from dfsfm.models.module import RefinerModule, track_errors
+from dfsfm.models.refiner import build_refiner
 from dfsfm.models.train import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -40,6 +42,26 @@ def test_resume_from_checkpoint(tmp_path):
     assert (tmp_path / "run" / "tensorboard").is_dir()
     with pytest.raises(FileNotFoundError, match="ckpt_path"):
         train(train_config(tmp_path, f"ckpt_path={tmp_path}/nope.ckpt"))
+    # fine-tuning starts from the weights only: a new run at step 0
+    tuned = train(train_config(tmp_path, "+trainer.fast_dev_run=true", f"init_from={last}", f"output={tmp_path}/run3"))
+    assert tuned["trainer"].global_step == 1
+    with pytest.raises(CheckpointError, match="init_from"):
+        train(train_config(tmp_path, f"init_from={tmp_path}/nope.pt"))
+
+
+def test_init_from_keeps_the_trained_weights_and_starts_added_parts_afresh(tmp_path):
+    cfg = dict(backbone="cnn", dim=16, patch=9, search=1, use_transformer=False)
+    torch.manual_seed(0)
+    trained = build_refiner(**cfg)
+    path = save_refiner(trained.state_dict(), cfg, tmp_path / "r.pt")
+    torch.manual_seed(1)
+    net = build_refiner(**{**cfg, "use_transformer": True})
+    fresh = init_weights(net, path)
+    assert fresh and all(k.startswith("transformer.") for k in fresh)
+    for k, v in trained.state_dict().items():
+        assert torch.equal(net.state_dict()[k], v), k
+    with pytest.raises(CheckpointError, match="another shape"):
+        init_weights(build_refiner(**{**cfg, "dim": 32}), path)
 
 
 def test_every_experiment_builds_its_model(tmp_path):

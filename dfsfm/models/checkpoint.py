@@ -71,6 +71,24 @@ def load_refiner(path: str | Path | None = None, option: str = "ckpt"):
     return net.eval()
 
 
+def init_weights(net, path: str | Path, option: str = "init_from") -> list[str]:
+    """Load the weights of checkpoint `path` (either form) into `net` to start a training run from
+    them (fine-tuning): every weight the checkpoint has must fit `net`; the ones it lacks (a
+    transformer added to a refiner trained without one) keep their initialisation and are returned."""
+    path = Path(str(path)).expanduser()
+    _, state = _read(path, option)
+    own = net.state_dict()
+    unknown = sorted(set(state) - set(own))
+    misfit = sorted(k for k in set(state) & set(own) if tuple(state[k].shape) != tuple(own[k].shape))
+    if unknown or misfit:
+        what = (f"weights the network does not have: {', '.join(unknown[:4])}" if unknown else
+                f"weights of another shape: {', '.join(f'{k} {tuple(state[k].shape)} vs {tuple(own[k].shape)}' for k in misfit[:3])}")
+        raise CheckpointError(f"{option}={path}: does not fit the configured network ({what}); "
+                              f"model.net must match the checkpoint's network but for added parts")
+    net.load_state_dict(state, strict=False)
+    return sorted(set(own) - set(state))
+
+
 def save_refiner(state_dict: dict, net_config: dict, dst: str | Path, metrics: dict | None = None) -> Path:
     """Write the compact form (network configuration, weights, metrics) to `dst` atomically."""
     import os

@@ -22,6 +22,12 @@ def train(cfg: DictConfig) -> dict:
     module = instantiate(cfg.model)
     # the network's configuration travels in the checkpoint, so that it can be rebuilt from the file
     module.hparams["net_config"] = OmegaConf.to_container(cfg.model.net, resolve=True)
+    if cfg.get("init_from"):  # fine-tuning: start from a checkpoint's weights (ckpt_path resumes a run instead)
+        from .checkpoint import init_weights
+
+        fresh = init_weights(module.net, cfg.init_from)
+        log.info("weights from %s%s", cfg.init_from,
+                 f"; initialised afresh: {len(fresh)} tensors ({', '.join(fresh[:3])}, ...)" if fresh else "")
     if hasattr(datamodule, "attach_network"):  # cached features are computed by the network's backbone
         datamodule.attach_network(module.net)
     out = Path(str(cfg.output))
