@@ -266,8 +266,8 @@ def test_refinement_holds_the_distortion_it_is_told_to(scene, coarse, random_ckp
                                                                     "refine.max_views": 2,
                                                                     "refine.reference": "random"},
                                       {"refine.transformer": False, "refine.precision": "bfloat16"},
-                                      {"refine.refiner": "ncc"}])
-def test_ablation_switches_run(scene, coarse, random_ckpt, tmp_path, ablation):
+                                      {"refine.refiner": "ncc", "refine.feature_memory_mb": 0}])
+def test_ablation_switches_run(scene, coarse, random_ckpt, tmp_path, ablation, caplog):
     summary = refine_existing(scene, coarse, tmp_path / "ablation",
                               **{"refine.iterations": 1, "refine.ckpt": str(random_ckpt), **ablation})
     (h,) = summary["refinement"]
@@ -278,6 +278,9 @@ def test_ablation_switches_run(scene, coarse, random_ckpt, tmp_path, ablation):
         assert h["refined_observations"] > 100 and h["median_keypoint_shift_px"] > 0
     if ablation.get("refine.topology") is False:
         assert h["ta_added_observations"] == 0
+    # feature maps that do not fit the memory are computed again, and the run says so
+    too_small = "do not all fit in refine.feature_memory_mb=0" in caplog.text
+    assert too_small == (ablation.get("refine.feature_memory_mb") == 0 and ablation.get("refine.refiner") is not False)
 
 
 def test_refine_an_existing_model_without_database(scene, coarse, random_ckpt, tmp_path, caplog):

@@ -143,6 +143,7 @@ class FeatureMemo:
             raise ValueError(f"precision={precision!r} is not one of {', '.join(PRECISIONS)}")
         self.max_bytes, self.items, self.bytes = int(max_bytes), OrderedDict(), 0
         self.precision = precision
+        self.dropped = 0  # feature maps not kept or pushed out: computed again when needed again
 
     def get(self, name: str) -> tuple[FeatureMap, float] | None:
         if name not in self.items:
@@ -159,6 +160,9 @@ class FeatureMemo:
             while self.bytes > self.max_bytes:
                 _, (old, _) = self.items.popitem(last=False)
                 self.bytes -= old.nbytes
+                self.dropped += 1
+        else:
+            self.dropped += 1
         return fmap
 
     def features(self, net, load_image, name: str, max_edge: int, device,
@@ -436,6 +440,7 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
         colmap.zero_distortion(rec)
 
     split: dict[str, float] = {}  # seconds of the iteration's parts
+    warned_memory = False
 
     @contextmanager
     def timed(part):
@@ -471,6 +476,12 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
                                                 settings.batch_tracks, progress, turns, feature_memo=memo,
                                                 timings=split)
                 split["refiner"] -= split.get("features", 0.0)  # the network's matching, features apart
+                if memo.dropped and not warned_memory:
+                    warned_memory = True
+                    log.warning("refinement: the refiner's feature maps do not all fit in refine.feature_memory_mb=%d "
+                                "(%d maps dropped so far), so they are computed again for later chunks and iterations; "
+                                "raise refine.feature_memory_mb or lower refine.max_edge", memo.max_bytes >> 20,
+                                memo.dropped)
                 colmap.set_keypoints(rec, obs.image_id, obs.point2D_idx, xy)
                 shift = np.linalg.norm(xy - obs.xy, axis=1)
                 counts, edges = np.histogram(shift, bins=SHIFT_BINS_PX)
