@@ -66,6 +66,7 @@ tracks:                  # task=tracks (dfsfm/eval/tracks.py)
     rows: [input, ncc, refiner, refiner_search, refiner_no_transformer]
     search: 7            # the refiner_search row's reference search w (the refiner row: 1, the reference stays)
     ncc: {template: 15, radius: 7}
+    precision: auto      # the learned refiner's image features, as refine.precision
     cache_dir: outputs/real_tracks_cache
   synthetic: true        # also the synthetic track bags below
   seeds: [300]           # synthetic scene seeds (never used in training: train uses 100.., val 200..)

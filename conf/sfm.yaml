@@ -52,6 +52,8 @@ verification:
   min_num_inliers: 15
   min_inlier_ratio: 0.3 # of a pair's matches (COLMAP's verification)
   max_num_trials: 10000 # RANSAC samples per model at most (COLMAP's); pairs that do not overlap cost all of them
+  shared_focal: true    # pairs of one camera also solve for its shared focal length (COLMAP's); false: as two
+                        # cameras, ~5x faster verification (most of the time goes to pairs that do not overlap)
   weak_pair_min_inlier_ratio: 0.6  # a pair below this ratio is dropped unless it is among the keep_top_k pairs with
   keep_top_k: 5                    # most inliers of both its images (0 ratio: keep all); wrong semi-dense matches
                                    # of views that do not overlap, or of a symmetric object's far side, fit F at 30-50 %
@@ -78,7 +80,9 @@ refine:                 # iterative refinement: multi-view track refinement + bu
   max_edge: 1024        # refiner features at most this many pixels on the longest side (0: full size)
   chunk_observations: 16384  # observations refined per chunk (the feature maps of their images are held at once)
   feature_memory_mb: 4096   # the refiner's feature maps kept (float16) for later chunks and iterations
-  precision: float32    # the refiner's image features: float32 | bfloat16 (autocast: DISK's features ~1.4x faster on a CPU with AMX, 0.001-0.008 px less accurate on real tracks)
+  precision: auto       # the refiner's image features: auto (mixed on a CPU with AMX / AVX-512 BF16, else float32) | float32 |
+                        # mixed (DISK's last, full-resolution layer in bfloat16: ~1.8x faster there, descriptors within ~0.3 %) |
+                        # bfloat16 (the whole U-Net under autocast: faster again, 0.001-0.008 px less accurate on real tracks)
   batch_tracks: 128     # track segments per refiner forward pass (memory: ~3 MB per segment of 16 views)
   refiner: learned      # learned (refine.ckpt) | ncc (classical patch alignment, refine.ncc) | none (bundle / topology adjustment only; also false)
   ncc: {template: 15, radius: 7}   # refine.refiner=ncc: the reference's template x template grey patch over each query's +-radius px

@@ -102,6 +102,52 @@ def test_bfloat16_features_stay_close_to_float32():
         FeatureMemo(precision="float8")
 
 
+def test_mixed_precision_rounds_only_the_disk_head():
+    from kornia.feature import DISK
+
+    from dfsfm.models.refiner import HeadConv2d
+    from dfsfm.sfm.refinement import FeatureMemo
+
+    torch.manual_seed(0)
+    net = build_refiner("disk", dim=128, pretrained=False, train_backbone=False, fusion="linear", patch=9,
+                        search=1).eval()
+    head = net.backbone.head
+    assert isinstance(head, HeadConv2d) and head.out_channels == 129  # DISK's last, full-resolution layer
+    # the same parameters under the same names: DISK weights and refiner checkpoints load unchanged
+    assert list(net.backbone.unet.state_dict()) == list(DISK().unet.state_dict())
+    image = (np.random.default_rng(0).random((64, 80, 3)) * 255).astype(np.uint8)
+    full, _ = FeatureMemo(precision="float32").features(net, lambda name: image, "a.png", 0, "cpu")
+    mixed, _ = FeatureMemo(precision="mixed").features(net, lambda name: image, "a.png", 0, "cpu")
+    whole, _ = FeatureMemo(precision="bfloat16").features(net, lambda name: image, "a.png", 0, "cpu")
+    full, mixed, whole = full.dense(), mixed.dense(), whole.dense()
+    assert not torch.equal(mixed, full) and not head.bfloat16  # rounded inside, switched off after
+    rel = lambda x: ((x - full).norm(dim=1) / full.norm(dim=1)).median().item()  # noqa: E731
+    assert rel(mixed) < 0.01 and rel(mixed) < rel(whole) / 2
+    x = torch.rand(1, 80, 8, 8)
+    head.bfloat16 = True
+    try:
+        y = head(x)
+        assert y.dtype == torch.float32
+        torch.testing.assert_close(y, torch.nn.functional.conv2d(x.bfloat16(), head.weight.bfloat16(),
+                                   head.bias.bfloat16(), padding=2).float())
+    finally:
+        head.bfloat16 = False
+    torch.testing.assert_close(head(x), torch.nn.functional.conv2d(x, head.weight, head.bias, padding=2))
+
+
+def test_auto_precision_follows_the_device(monkeypatch):
+    from dfsfm.sfm import refinement
+
+    monkeypatch.setattr(refinement, "native_bfloat16", lambda device: True)
+    assert refinement.resolve_precision("auto", "cpu") == "mixed"
+    assert refinement.resolve_precision("auto", torch.device("cuda", 0)) == "float32"  # TF32 is fast there
+    monkeypatch.setattr(refinement, "native_bfloat16", lambda device: False)
+    assert refinement.resolve_precision("auto", "cpu") == "float32"  # emulated bfloat16 is slower
+    assert refinement.resolve_precision("bfloat16", "cpu") == "bfloat16"
+    with pytest.raises(ValueError, match="precision='half'"):
+        refinement.resolve_precision("half", "cpu")
+
+
 # ---- the loop on a synthetic scene ---------------------------------------------------------------
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):

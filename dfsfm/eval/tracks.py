@@ -179,7 +179,7 @@ def error_stats(err: np.ndarray, seconds: float | None = None) -> dict:
 
 def evaluate_real_scene(rt, rows, protocols, ckpt=None, perturbation: float = 4.0, seed: int = 0,
                         max_views: int = 16, ncc_cfg: dict | None = None, progress: bool = True,
-                        search: int = 7) -> dict:
+                        search: int = 7, precision: str = "auto") -> dict:
     """{protocol: {row: stats}} on one scene's ground-truth tracks `rt` (see the module docstring).
     `reference_fixed` rows hold the error of the refined queries and, under `reprojection`, that of
     the triangulated refined tracks (a reference search moves the reference, and the queries follow
@@ -197,7 +197,8 @@ def evaluate_real_scene(rt, rows, protocols, ckpt=None, perturbation: float = 4.
     is_query[refs] = False
     inputs = {"reference_fixed": rt.obs_xy + noise * is_query[:, None], "all_perturbed": rt.obs_xy + noise}
     out = {p: {} for p in protocols}
-    memos = {"ncc": FeatureMemo(), "learned": FeatureMemo(8 << 30)}  # shared by the rows of one backbone
+    # shared by the rows of one backbone; `precision`: the learned refiner's features (refine.precision)
+    memos = {"ncc": FeatureMemo(), "learned": FeatureMemo(8 << 30, precision)}
     for row in rows:
         net = _refiner_for_row(row, ckpt, ncc_cfg or {}, search)
         memo = memos["ncc" if row == "ncc" else "learned"]
@@ -265,7 +266,8 @@ def evaluate_real_tracks(cfg: DictConfig, progress: bool = True) -> dict:
         if rt.num_tracks == 0:
             raise TrackEvalError(f"{folder}: no ground-truth track passed tracks.real.max_error={r.max_error} px")
         res = evaluate_real_scene(rt, list(r.rows), list(r.protocols), t.ckpt, float(r.perturbation),
-                                  int(r.seed), int(r.max_views), ncc_cfg, progress, int(r.search))
+                                  int(r.seed), int(r.max_views), ncc_cfg, progress, int(r.search),
+                                  str(r.get("precision", "auto")))
         out[folder.name] = {"tracks": rt.num_tracks, "observations": rt.num_observations, **res}
     return out
 

@@ -124,7 +124,44 @@ def _chunks(segments: Segments, budget: int):
         yield start, len(sizes)
 
 
-PRECISIONS = ("float32", "bfloat16")  # of the refiner's image features (refine.precision)
+PRECISIONS = ("auto", "float32", "mixed", "bfloat16")  # of the refiner's image features (refine.precision)
+
+
+def native_bfloat16(device) -> bool:
+    """Whether `device` computes bfloat16 convolutions natively: a CUDA GPU that supports it, a CPU
+    with AMX or AVX-512 BF16 (elsewhere bfloat16 is emulated and slower than float32)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    if device.type != "cpu":
+        return False
+    checks = [getattr(torch.cpu, name, None) for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")]
+    return any(bool(check()) for check in checks if check is not None)
+
+
+def resolve_precision(precision: str, device) -> str:
+    """`refine.precision` for `device`: `auto` is `mixed` where bfloat16 is native, else `float32`."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision={precision!r} is not one of {', '.join(PRECISIONS)}")
+    if precision != "auto":
+        return precision
+    return "mixed" if torch.device(device).type == "cpu" and native_bfloat16(device) else "float32"
+
+
+@contextmanager
+def feature_precision(net, precision: str, device_type: str):
+    """Compute `net`'s image features at `precision` (resolved): `mixed` runs the backbone's head
+    convolution (`HeadConv2d`, DISK's full-resolution last layer) in bfloat16, `bfloat16` the whole
+    backbone under autocast; backbones without a head run `mixed` in float32."""
+    head = getattr(net.backbone, "head", None) if precision == "mixed" else None
+    if head is not None:
+        head.bfloat16 = True
+    try:
+        with torch.autocast(device_type, dtype=torch.bfloat16, enabled=precision == "bfloat16"):
+            yield
+    finally:
+        if head is not None:
+            head.bfloat16 = False
 
 
 class FeatureMemo:
@@ -133,16 +170,17 @@ class FeatureMemo:
     Images do not change during refinement, so each image's features are computed once per run when
     they all fit; float16 is also what cached training features are stored as
     (`dfsfm.data.feature_cache`). A memo belongs to one refiner (its token map is applied).
-    `precision="bfloat16"` computes them under bfloat16 autocast (faster on CPUs with AMX or
-    AVX-512 BF16, slightly less accurate)."""
+    `precision` (`feature_precision`; `auto` resolved per device): `mixed` computes DISK's last
+    layer in bfloat16 (about 1.8x faster on a CPU with AMX, descriptors within ~0.3 % of float32),
+    `bfloat16` the whole U-Net under autocast (faster again, measurably less accurate)."""
 
-    def __init__(self, max_bytes: int = 4 << 30, precision: str = "float32"):
+    def __init__(self, max_bytes: int = 4 << 30, precision: str = "auto"):
         from collections import OrderedDict
 
         if precision not in PRECISIONS:
             raise ValueError(f"precision={precision!r} is not one of {', '.join(PRECISIONS)}")
         self.max_bytes, self.items, self.bytes = int(max_bytes), OrderedDict(), 0
-        self.precision = precision
+        self.precision = precision  # resolved per device in `features`
         self.dropped = 0  # feature maps not kept or pushed out: computed again when needed again
 
     def get(self, name: str) -> tuple[FeatureMap, float] | None:
@@ -174,7 +212,7 @@ class FeatureMemo:
             return hit
         t0 = time.perf_counter()
         x, s = _to_tensor(load_image(name), max_edge, device)
-        with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=self.precision == "bfloat16"):
+        with feature_precision(net, resolve_precision(self.precision, x.device), x.device.type):
             computed = net.token_features(x)
         fmap = self.put(name, computed.float(), s)
         if timings is not None:
@@ -366,7 +404,7 @@ class RefineSettings:
     chunk_observations: int
     batch_tracks: int
     feature_memory_mb: int
-    precision: str = "float32"
+    precision: str = "auto"
     ba_function_tolerance: float = 1e-6
 
     @classmethod
