@@ -188,6 +188,7 @@ def test_unrelated_images_explain_the_failure(tmp_path):
     ({"camera.distortion_min_outer_mapping": -0.1}, "camera.distortion_min_outer_mapping=-0.1"),
     ({"verification.keep_top_k": 0}, "verification.keep_top_k=0"),
     ({"verification.max_num_trials": 0}, "verification.max_num_trials=0"),
+    ({"verification.shared_focal": "no"}, "verification.shared_focal='no'"),
 ])
 def test_bad_config_values(tmp_path, textured_scene, override, message):
     override = {"images": str(textured_scene), **override}

@@ -77,3 +77,17 @@ def test_verification_finds_the_geometry_and_obeys_the_trial_cap(tmp_path):
         counts[trials] = {(a, b): n for a, b, n in verified_pair_counts(db)}.get(("a.png", "b.png"), 0)
     assert counts[10000] >= 58  # the 60 true matches (and perhaps a chance outlier or two)
     assert counts[3] < counts[10000]  # three samples rarely hit five of 30 % inliers
+
+
+def test_verification_as_two_cameras_finds_the_same_geometry(tmp_path):
+    from dfsfm.sfm.colmap import verify_matches
+
+    counts = {}
+    for shared in (True, False):
+        db = tmp_path / f"{shared}.db"
+        _two_view_database(db, seed=1)
+        assert verify_matches(db, [("a.png", "b.png")], 2.0, min_num_inliers=15, shared_focal=shared) == []
+        counts[shared] = {(a, b): n for a, b, n in verified_pair_counts(db)}.get(("a.png", "b.png"), 0)
+        with pycolmap.Database.open(str(db)) as opened:  # the database keeps its one camera
+            assert [c.camera_id for c in opened.read_all_cameras()] == [1]
+    assert counts[False] >= 58 and abs(counts[True] - counts[False]) <= 2

@@ -180,7 +180,7 @@ def two_view_options(ransac_max_error: float, min_num_inliers: int = 15, min_inl
 def verify_matches(db_path: str | Path, pairs: list[tuple[str, str]], ransac_max_error: float,
                    min_num_inliers: int = 15, min_inlier_ratio: float = 0.0, seed: int = 0,
                    num_threads: int = 1, progress: bool = False,
-                   max_num_trials: int = 10000) -> list[tuple[str, str, str]]:
+                   max_num_trials: int = 10000, shared_focal: bool = True) -> list[tuple[str, str, str]]:
     """Geometric verification (RANSAC on F / E / H, COLMAP's two-view estimator) of the raw matches
     of `pairs` in the database; writes each pair's two-view geometry as `pycolmap.verify_matches`
     does (the same inliers), but from the names in memory: image names may hold spaces or any
@@ -189,6 +189,10 @@ def verify_matches(db_path: str | Path, pairs: list[tuple[str, str]], ransac_max
     on the thread count). A pair whose estimate raises (odd data) stays unverified; returns those
     as (name0, name1, error message). `max_num_trials` caps each RANSAC (COLMAP's 10,000): a pair of
     views that do not overlap, whose few chance inliers never end the sampling early, costs all of them.
+    `shared_focal=False` estimates the two images of a pair as two cameras even when they share one:
+    COLMAP then skips the solve for the shared camera's focal length that it runs on such pairs
+    (about 5x the cost of the fundamental / homography estimates, most of it spent on pairs that do
+    not overlap); the inliers can differ.
     """
     opts = two_view_options(ransac_max_error, min_num_inliers, min_inlier_ratio, seed, max_num_trials)
     with pycolmap.Database.open(str(db_path)) as db:
@@ -196,13 +200,17 @@ def verify_matches(db_path: str | Path, pairs: list[tuple[str, str]], ransac_max
         cameras = {im.image_id: db.read_camera(im.camera_id) for im in images.values()}
         points = {im.image_id: np.asarray(db.read_keypoints(im.image_id), np.float64)[:, :2]
                   for im in images.values()}
+        if not shared_focal:  # the second image of a pair through a copy of its camera with another id
+            offset = max(cameras_.camera_id for cameras_ in cameras.values()) + 1
+            others = {iid: _camera_copy(c, c.camera_id + offset) for iid, c in cameras.items()}
         jobs = [(a, b, images[a].image_id, images[b].image_id) for a, b in pairs]
         jobs = [(a, b, i, j, db.read_matches(i, j)) for a, b, i, j in jobs if db.exists_matches(i, j)]
 
     def estimate(job):
         a, b, i, j, matches = job
         try:
-            return pycolmap.estimate_two_view_geometry(cameras[i], points[i], cameras[j], points[j], matches, opts)
+            second = cameras[j] if shared_focal else others[j]
+            return pycolmap.estimate_two_view_geometry(cameras[i], points[i], second, points[j], matches, opts)
         except (RuntimeError, ValueError) as e:
             return f"{type(e).__name__}: {error_line(e)}"
 
@@ -219,6 +227,13 @@ def verify_matches(db_path: str | Path, pairs: list[tuple[str, str]], ransac_max
             else:
                 db.write_two_view_geometry(i, j, geometry)
     return failed
+
+
+def _camera_copy(camera: pycolmap.Camera, camera_id: int) -> pycolmap.Camera:
+    copy = pycolmap.Camera(model=camera.model, width=camera.width, height=camera.height,
+                           params=camera.params, camera_id=camera_id)
+    copy.has_prior_focal_length = camera.has_prior_focal_length
+    return copy
 
 
 def prune_weak_pairs(db_path: str | Path, keep_top_k: int, min_inlier_ratio: float) -> list[tuple[str, str, int, float]]:

@@ -74,6 +74,8 @@ def validate_config(cfg: DictConfig) -> None:
             number(option, lambda v: 0 <= v < 1, "a number in [0, 1)")
         number("verification.keep_top_k", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1")
         number("verification.max_num_trials", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1")
+        require(OmegaConf.select(cfg, "verification.shared_focal", default=True), "verification.shared_focal",
+                lambda v: isinstance(v, bool), "true or false", number=False)
         require(cfg.camera.distortion, "camera.distortion", lambda v: v in DISTORTION_MODES,
                 f"one of {', '.join(DISTORTION_MODES)}", number=False)
         for option in ("camera.distortion_min_outer", "camera.distortion_min_outer_mapping"):
@@ -294,7 +296,8 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
             failed = colmap.verify_matches(db_path, pairs, ransac_px, cfg.verification.min_num_inliers,
                                            cfg.verification.min_inlier_ratio, seed=cfg.seed,
                                            num_threads=thread_count(cfg.num_threads), progress=progress,
-                                           max_num_trials=cfg.verification.max_num_trials)
+                                           max_num_trials=cfg.verification.max_num_trials,
+                                           shared_focal=cfg.verification.get("shared_focal", True))
             for a, b, why in failed:
                 log.warning("verification of (%s, %s) failed, the pair is left out: %s", a, b, why)
             summary["verification_failed"] = [[a, b, why] for a, b, why in failed]
