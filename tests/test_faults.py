@@ -133,6 +133,28 @@ def test_a_failed_refinement_keeps_the_coarse_model_and_says_where(scene, refere
     assert "refinement failed" in (out / "report.html").read_text()
 
 
+def test_an_iteration_that_empties_the_model_keeps_the_one_before(scene, reference, tmp_path, monkeypatch, caplog):
+    adjust, calls = colmap.bundle_adjust, []
+    per_iteration = int(config(scene, tmp_path).refine.ba_ta_rounds) + 1  # adjustments per iteration
+
+    def then_empty(rec, *args, **kwargs):  # the second iteration's adjustments lose every point
+        adjust(rec, *args, **kwargs)
+        calls.append(1)
+        if len(calls) > per_iteration:
+            for point_id in list(rec.point3D_ids()):
+                rec.delete_point3D(point_id)
+
+    monkeypatch.setattr(colmap, "bundle_adjust", then_empty)
+    out = tmp_path / "o"
+    shutil.copytree(reference[1] / "cache", out / "cache")
+    with caplog.at_level(logging.WARNING, logger="dfsfm"):
+        summary = run_sfm(config(scene, out), progress=False)
+    assert "refinement iteration 1 left no 3D point" in summary["refinement_stopped"]
+    assert "the model of iteration 0 is kept" in caplog.text and [h["iteration"] for h in summary["refinement"]] == [0]
+    assert summary["final_model"] == "refined" and "error" not in summary
+    assert_same_model(out / "refined", reference[1] / "refined_iter0")
+
+
 # ---- two runs, one folder ------------------------------------------------------------------------------
 def test_a_second_run_on_a_busy_output_folder_is_refused(scene, reference, tmp_path):
     out = tmp_path / "o"

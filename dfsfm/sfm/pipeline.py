@@ -506,6 +506,9 @@ def _run_sfm(cfg: DictConfig, out: Path, known_poses: bool, progress: bool) -> d
                                      refine_distortion=distortion["refinement"]["refined"],
                                      seed=int(cfg.seed), num_threads=int(cfg.num_threads), progress=progress,
                                      turns=turns, feature_memo=memo)
+            if history[-1].get("stopped"):  # a later iteration emptied the model: keep the last that did not
+                rec = colmap.read_reconstruction(out / f"refined_iter{history[-1]['iteration']}")
+                summary["refinement_stopped"] = history[-1]["stopped"]
         except (RefinementError, RuntimeError, ValueError, MemoryError) as e:
             stats = summary["coarse"]
             what = str(e) if isinstance(e, RefinementError) else f"{type(e).__name__}: {e}"

@@ -153,7 +153,7 @@ def feature_precision(net, precision: str, device_type: str):
     """Compute `net`'s image features at `precision` (resolved): `mixed` runs the backbone's head
     convolution (`HeadConv2d`, DISK's full-resolution last layer) in bfloat16, `bfloat16` the whole
     backbone under autocast; backbones without a head run `mixed` in float32."""
-    head = getattr(net.backbone, "head", None) if precision == "mixed" else None
+    head = getattr(getattr(net, "backbone", None), "head", None) if precision == "mixed" else None
     if head is not None:
         head.bfloat16 = True
     try:
@@ -467,7 +467,9 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
     and returns per-iteration statistics. `db_path` (or None) gives TA its correspondence graph;
     `turns` the quarter turns that make images upright (see `refine_observations`);
     `refine_distortion=False` sets the cameras' radial distortion to 0 and holds it there
-    (`cameras.distortion_choice`)."""
+    (`cameras.distortion_choice`). An iteration after the first that leaves no 3D point ends the
+    loop: the last entry's `stopped` says so, `rec` then holds no 3D point and `refined_iter<k>/` of that
+    entry is the result; the first iteration leaving none raises `RefinementError`."""
     from . import colmap
 
     names = {int(i): rec.images[i].name for i in rec.images}
@@ -540,8 +542,13 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
                         removed += ta.filter(settings.max_error, settings.min_tri_angle)
             bundle_adjust()
             if rec.num_points3D() == 0:
-                raise RefinementError(f"refinement iteration {it} left no 3D point within "
-                                      f"refine.max_error={settings.max_error} px")
+                why = f"refinement iteration {it} left no 3D point within refine.max_error={settings.max_error} px"
+                if not history:
+                    raise RefinementError(why)
+                # a later iteration emptied the model: the last one that did not is the result
+                history[-1]["stopped"] = f"{why}; the model of iteration {it - 1} is kept"
+                log.warning("%s", history[-1]["stopped"])
+                break
             stat.update({"ta_added_observations": int(added), "filtered_observations": int(removed),
                          **colmap.reconstruction_stats(rec),
                          "seconds_by_part": {k: round(v, 3) for k, v in split.items()}})
