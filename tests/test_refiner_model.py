@@ -79,6 +79,23 @@ def test_match_on_token_maps_equals_match_on_feature_patches(transformer):
             torch.testing.assert_close(plain.candidate_mean, mean, atol=1e-4, rtol=1e-4)
 
 
+@pytest.mark.parametrize("size", [(32, 48), (37, 50)])
+def test_token_map_folded_into_the_disk_head_equals_projecting_the_descriptors(size):
+    torch.manual_seed(0)
+    net = build_refiner("disk", dim=64, fusion="linear", pretrained=False, train_backbone=False, patch=9,
+                        search=1).eval()
+    with torch.no_grad():
+        net.backbone.project.weight.add_(0.2 * torch.randn(64, 128))
+        images = torch.rand(1, 3, *size)
+        plain = net.backbone.tokens(net.features(images).permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+        folded = net.token_features(images)
+    assert folded.shape == plain.shape == (1, 64, *size) and net.backbone.head.folded is None
+    torch.testing.assert_close(folded, plain, atol=1e-4, rtol=1e-4)
+    if size == (32, 48):  # no padding to crop: the map comes out channels last, as FeatureMap keeps it
+        assert folded.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(FeatureMap(folded, torch.float32).dense(), plain)
+
+
 def test_output_shapes_and_positive_variances():
     model = tiny_refiner().eval()
     images, index, loc, valid = batch()

@@ -67,6 +67,7 @@ class HeadConv2d(nn.Conv2d):
     ~13 % (the rounding compounds through the earlier layers and normalisations)."""
 
     bfloat16 = False
+    folded: tuple[torch.Tensor, torch.Tensor | None] | None = None  # (weight, bias) used instead, channels-last output
 
     @classmethod
     def like(cls, conv: nn.Conv2d) -> "HeadConv2d":
@@ -76,10 +77,13 @@ class HeadConv2d(nn.Conv2d):
         return head
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        weight, bias = self.folded or (self.weight, self.bias)
+        if self.folded is not None:  # channels last in memory: what `FeatureMap` stores
+            x = x.contiguous(memory_format=torch.channels_last)
         if not self.bfloat16 or x.dtype != torch.float32 or torch.is_autocast_enabled(x.device.type):
-            return super().forward(x)
-        bias = None if self.bias is None else self.bias.bfloat16()
-        return self._conv_forward(x.bfloat16(), self.weight.bfloat16(), bias).float()
+            return self._conv_forward(x, weight, bias)
+        bias = None if bias is None else bias.bfloat16()
+        return self._conv_forward(x.bfloat16(), weight.bfloat16(), bias).float()
 
 
 class DiskBackbone(nn.Module):
@@ -131,6 +135,24 @@ class DiskBackbone(nn.Module):
     def tokens(self, patches: torch.Tensor) -> torch.Tensor:
         """The per-pixel part applied to extracted patches (..., desc_dim) -> (..., dim)."""
         return self.project(patches) if self.fusion == "linear" else patches
+
+    def token_features(self, images: torch.Tensor) -> torch.Tensor:
+        """`tokens` of `forward(images)` as a (B, dim, H, W) map, channels last in memory. With the
+        linear fusion the token map is folded into the U-Net's last convolution (both are linear:
+        one convolution of `project.weight @ head.weight` instead of 129 channels and a per-pixel
+        projection after)."""
+        if self.fusion != "linear":
+            return self.tokens(self(images).permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+        head, P = self.head, self.project.weight
+        weight = torch.einsum("od,dikl->oikl", P, head.weight[:self.desc_dim])
+        bias = None if head.bias is None else P @ head.bias[:self.desc_dim]
+        h, w = images.shape[-2:]
+        x = F.pad(images, (0, (-w) % 16, 0, (-h) % 16), mode="replicate")
+        head.folded = (weight, bias)
+        try:
+            return self.unet(x)[:, :, :h, :w]
+        finally:
+            head.folded = None
 
     def train(self, mode: bool = True):
         super().train(mode)
@@ -269,7 +291,8 @@ class FeatureMap:
         f = features[0] if features.dim() == 4 else features
         C, H, W = f.shape
         self.height, self.width, self.channels = int(H), int(W), int(C)
-        self.rows = torch.cat([f.permute(1, 2, 0).reshape(H * W, C), f.new_zeros(1, C)]).to(dtype).contiguous()
+        self.rows = f.new_zeros(H * W + 1, C, dtype=dtype)
+        self.rows[:-1].view(H, W, C).copy_(f.permute(1, 2, 0))
 
     @property
     def nbytes(self) -> int:
@@ -353,6 +376,8 @@ class MultiViewRefiner(nn.Module):
         `match(..., tokens=True)`: sampling is linear and the map has no bias, so mapping the whole
         feature map once equals mapping every sampled patch (inference samples each image's map many
         times, in every refinement iteration)."""
+        if hasattr(self.backbone, "token_features"):
+            return self.backbone.token_features(images)
         f = self.features(images)
         return self.backbone.tokens(f.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
 
