@@ -53,7 +53,8 @@ verification:
   min_inlier_ratio: 0.3 # of a pair's matches (COLMAP's verification)
   max_num_trials: 10000 # RANSAC samples per model at most (COLMAP's); pairs that do not overlap cost all of them
   shared_focal: true    # pairs of one camera also solve for its shared focal length (COLMAP's); false: as two
-                        # cameras, ~5x faster verification (most of the time goes to pairs that do not overlap)
+                        # cameras, ~5x faster verification on pairs that do not overlap, but far worse models on
+                        # real photos (entry_p10 AUC@5 93.5 -> 1.2; README, Performance)
   weak_pair_min_inlier_ratio: 0.6  # a pair below this ratio is dropped unless it is among the keep_top_k pairs with
   keep_top_k: 5                    # most inliers of both its images (0 ratio: keep all); wrong semi-dense matches
                                    # of views that do not overlap, or of a symmetric object's far side, fit F at 30-50 %
@@ -81,7 +82,7 @@ refine:                 # iterative refinement: multi-view track refinement + bu
   chunk_observations: 16384  # observations refined per chunk (the feature maps of their images are held at once)
   feature_memory_mb: 4096   # the refiner's feature maps kept (float16) for later chunks and iterations
   precision: auto       # the refiner's image features: auto (mixed on a CPU with AMX / AVX-512 BF16, else float32) | float32 |
-                        # mixed (DISK's last, full-resolution layer in bfloat16: ~1.8x faster there, descriptors within ~0.3 %) |
+                        # mixed (DISK's last, full-resolution layer in bfloat16: its features ~2x faster there, within ~0.35 %) |
                         # bfloat16 (the whole U-Net under autocast: faster again, 0.001-0.008 px less accurate on real tracks)
   batch_tracks: 128     # track segments per refiner forward pass (memory: ~3 MB per segment of 16 views)
   refiner: learned      # learned (refine.ckpt) | ncc (classical patch alignment, refine.ncc) | none (bundle / topology adjustment only; also false)

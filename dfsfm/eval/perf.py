@@ -278,10 +278,12 @@ def _plot(result: dict, methods: list[str], path: Path) -> bool:
         pts = [(r["views"], r["stages"].get(stage)) for r in mine if r["stages"].get(stage)]
         if pts and max(s for _, s in pts) >= 0.5:  # the stages that matter
             a.plot(*zip(*pts), marker="o", label=f"{base} {stage}")
-    for m in methods[1:]:
+    shades = ["k", "0.45", "0.7"]  # the whole runs: the first method, then the others, in greys
+    for n, m in enumerate(methods):
         pts = sorted((r["views"], r["wall_seconds"]) for r in series if r["method"] == m)
         if pts:
-            a.plot(*zip(*pts), marker="s", linestyle="--", color="k", label=f"{m} (total)")
+            a.plot(*zip(*pts), marker="s^vD"[n % 4], linestyle="--", color=shades[min(n, len(shades) - 1)],
+                   label=f"{m} (total)")
     a.set_xscale("log")
     a.set_yscale("log")
     a.set_xlabel("views")

@@ -192,7 +192,8 @@ def verify_matches(db_path: str | Path, pairs: list[tuple[str, str]], ransac_max
     `shared_focal=False` estimates the two images of a pair as two cameras even when they share one:
     COLMAP then skips the solve for the shared camera's focal length that it runs on such pairs
     (about 5x the cost of the fundamental / homography estimates, most of it spent on pairs that do
-    not overlap); the inliers can differ.
+    not overlap); the inliers differ, and on real photos with a guessed focal length the models
+    get much worse (README, *Performance*).
     """
     opts = two_view_options(ransac_max_error, min_num_inliers, min_inlier_ratio, seed, max_num_trials)
     with pycolmap.Database.open(str(db_path)) as db:
