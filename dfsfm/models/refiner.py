@@ -61,7 +61,7 @@ class CNNBackbone(nn.Module):
 
 class HeadConv2d(nn.Conv2d):
     """A convolution that may run in bfloat16 (`bfloat16 = True`): input, weights and bias rounded
-    to bfloat16, the result returned as float32. Used for DISK's last, full-resolution layer (80 ->
+    to bfloat16 (oneDNN accumulates in float32), the bfloat16 result returned as float32. Used for DISK's last, full-resolution layer (80 ->
     129 channels, 5 x 5: about three quarters of the U-Net's arithmetic), where this keeps the
     descriptors within ~0.3 % of float32, while the whole U-Net under bfloat16 autocast drifts by
     ~13 % (the rounding compounds through the earlier layers and normalisations)."""
@@ -78,12 +78,14 @@ class HeadConv2d(nn.Conv2d):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         weight, bias = self.folded or (self.weight, self.bias)
-        if self.folded is not None:  # channels last in memory: what `FeatureMap` stores
-            x = x.contiguous(memory_format=torch.channels_last)
         if not self.bfloat16 or x.dtype != torch.float32 or torch.is_autocast_enabled(x.device.type):
+            if self.folded is not None:  # channels last in memory: what `FeatureMap` stores
+                x = x.contiguous(memory_format=torch.channels_last)
             return self._conv_forward(x, weight, bias)
+        # channels last also for speed: oneDNN's bfloat16 convolution is ~3x faster on it than on NCHW
+        x = x.bfloat16().contiguous(memory_format=torch.channels_last)
         bias = None if bias is None else bias.bfloat16()
-        return self._conv_forward(x.bfloat16(), weight.bfloat16(), bias).float()
+        return self._conv_forward(x, weight.bfloat16(), bias).float()
 
 
 class DiskBackbone(nn.Module):
