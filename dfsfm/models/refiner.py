@@ -61,10 +61,11 @@ class CNNBackbone(nn.Module):
 
 class HeadConv2d(nn.Conv2d):
     """A convolution that may run in bfloat16 (`bfloat16 = True`): input, weights and bias rounded
-    to bfloat16 (oneDNN accumulates in float32), the bfloat16 result returned as float32. Used for DISK's last, full-resolution layer (80 ->
-    129 channels, 5 x 5: about three quarters of the U-Net's arithmetic), where this keeps the
-    descriptors within ~0.3 % of float32, while the whole U-Net under bfloat16 autocast drifts by
-    ~13 % (the rounding compounds through the earlier layers and normalisations)."""
+    to bfloat16 (oneDNN accumulates in float32), the bfloat16 result returned as float32. Used for
+    DISK's last, full-resolution layer (80 -> 129 channels, 5 x 5: about three quarters of the
+    U-Net's arithmetic), where this keeps the descriptors within ~0.35 % of float32, while the
+    whole U-Net under bfloat16 autocast drifts by ~13 % (the rounding compounds through the
+    earlier layers and normalisations)."""
 
     bfloat16 = False
     folded: tuple[torch.Tensor, torch.Tensor | None] | None = None  # (weight, bias) used instead, channels-last output
