@@ -51,6 +51,7 @@ def test_table_ratios_fits_and_files(perf):
     assert e["matching_pairs_per_s"] > 0 and e["refiner_obs_per_s"] > 0 and e["ba_ms_per_1000_obs"] > 0
     assert "matching ~ views^b" in result["fits"] and "refinement ~ observations^b" in result["fits"]
     assert result["machine"]["cores"] >= 1 and result["machine"]["torch_threads"] >= 1
+    assert result["machine"]["cpu_auto_precision"] in ("mixed", "float32")
     files = result["files"]
     rows = list(csv.reader(open(files["perf.csv"])))
     assert rows[0][:4] == ["scene", "views", "pairs_mode", "method"] and len(rows) == 5

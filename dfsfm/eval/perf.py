@@ -42,9 +42,13 @@ def machine() -> dict:
             cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), cpu)
     except OSError:
         pass
+    from ..sfm.refinement import native_bfloat16, resolve_precision
+
     return {"cpu": cpu, "cores": thread_count(-1), "torch_threads": torch.get_num_threads(),
             "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
-            "python": platform.python_version(), "torch": torch.__version__}
+            "python": platform.python_version(), "torch": torch.__version__,
+            "cpu_bfloat16": native_bfloat16("cpu"),  # and so what refine.precision=auto is on the CPU:
+            "cpu_auto_precision": resolve_precision("auto", "cpu")}
 
 
 def perf_scenes(cfg: DictConfig, progress: bool = True) -> list[dict]:
@@ -233,7 +237,8 @@ def perf_markdown(result: dict, methods: list[str]) -> str:
         lines.append("| " + " | ".join(cells) + " |")
     m = result["machine"]
     lines += ["", f"machine: {m['cpu']}, {m['cores']} cores, torch {m['torch']} with {m['torch_threads']} "
-                  f"threads, CUDA: {m['cuda'] or 'none'}"]
+                  f"threads, CUDA: {m['cuda'] or 'none'}"
+                  + (f", refine.precision=auto on the CPU: {m['cpu_auto_precision']}" if "cpu_auto_precision" in m else "")]
     if result["fits"]:
         lines += ["", "growth over the synthetic series: " + ", ".join(f"{k}: {v}" for k, v in result["fits"].items())]
     return "\n".join(lines) + "\n"
