@@ -202,7 +202,7 @@ def verify_matches(db_path: str | Path, pairs: list[tuple[str, str]], ransac_max
         points = {im.image_id: np.asarray(db.read_keypoints(im.image_id), np.float64)[:, :2]
                   for im in images.values()}
         if not shared_focal:  # the second image of a pair through a copy of its camera with another id
-            offset = max(cameras_.camera_id for cameras_ in cameras.values()) + 1
+            offset = max(c.camera_id for c in cameras.values()) + 1
             others = {iid: _camera_copy(c, c.camera_id + offset) for iid, c in cameras.items()}
         jobs = [(a, b, images[a].image_id, images[b].image_id) for a, b in pairs]
         jobs = [(a, b, i, j, db.read_matches(i, j)) for a, b, i, j in jobs if db.exists_matches(i, j)]

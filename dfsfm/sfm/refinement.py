@@ -139,10 +139,14 @@ def native_bfloat16(device) -> bool:
     return any(bool(check()) for check in checks if check is not None)
 
 
-def resolve_precision(precision: str, device) -> str:
-    """`refine.precision` for `device`: `auto` is `mixed` where bfloat16 is native, else `float32`."""
+def _check_precision(precision: str) -> None:
     if precision not in PRECISIONS:
         raise ValueError(f"precision={precision!r} is not one of {', '.join(PRECISIONS)}")
+
+
+def resolve_precision(precision: str, device) -> str:
+    """`refine.precision` for `device`: `auto` is `mixed` where bfloat16 is native, else `float32`."""
+    _check_precision(precision)
     if precision != "auto":
         return precision
     return "mixed" if torch.device(device).type == "cpu" and native_bfloat16(device) else "float32"
@@ -171,14 +175,13 @@ class FeatureMemo:
     they all fit; float16 is also what cached training features are stored as
     (`dfsfm.data.feature_cache`). A memo belongs to one refiner (its token map is applied).
     `precision` (`feature_precision`; `auto` resolved per device): `mixed` computes DISK's last
-    layer in bfloat16 (about 1.8x faster on a CPU with AMX, descriptors within ~0.3 % of float32),
+    layer in bfloat16 (features about 2x faster on a CPU with AMX, within ~0.35 % of float32),
     `bfloat16` the whole U-Net under autocast (faster again, measurably less accurate)."""
 
     def __init__(self, max_bytes: int = 4 << 30, precision: str = "auto"):
         from collections import OrderedDict
 
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision={precision!r} is not one of {', '.join(PRECISIONS)}")
+        _check_precision(precision)
         self.max_bytes, self.items, self.bytes = int(max_bytes), OrderedDict(), 0
         self.precision = precision  # resolved per device in `features`
         self.dropped = 0  # feature maps not kept or pushed out: computed again when needed again
