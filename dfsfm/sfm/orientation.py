@@ -111,7 +111,7 @@ class OrientationSettings:
 @dataclass
 class OrientationResult:
     rotations: dict[str, int]  # name -> quarter turns applied before matching (0 for most)
-    votes: list[tuple[str, str, int, list[int]]]  # (a, b, k*, inliers per k) of the tree's pairs
+    votes: list[tuple[str, str, int, list[int | None]]]  # (a, b, k*, inliers per k, None: not estimated) of the tree's pairs
 
 
 class _SparseXFeat:
@@ -136,20 +136,47 @@ class _SparseXFeat:
             f = self.net.detectAndCompute(x, top_k=self.top_k)[0]
         return f["keypoints"].numpy().astype(np.float32), f["descriptors"]
 
-    def inliers(self, f0, f1, ransac_px: float) -> int:
+    def matches(self, f0, f1):
+        """Mutual nearest neighbours of cosine similarity > 0.82 (XFeat's `match`): (i0, i1) numpy."""
         (p0, d0), (p1, d1) = f0, f1
         if len(p0) < 8 or len(p1) < 8:
-            return 0
-        i0, i1 = self.net.match(d0, d1, min_cossim=0.82)
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        best01, nn01 = (d0 @ d1.t()).max(dim=1)
+        nn10 = (d1 @ d0.t()).max(dim=1).indices  # a row-wise max: much faster than argmax over columns
+        idx0 = np.arange(len(p0))
+        keep = ((nn10[nn01].numpy() == idx0) & (best01.numpy() > 0.82))
+        return idx0[keep], nn01.numpy()[keep]
+
+    def inliers(self, f0, f1, ransac_px: float, matches=None) -> int:
+        i0, i1 = self.matches(f0, f1) if matches is None else matches
         if len(i0) < 8:
             return 0
         try:  # OpenCV asserts on some degenerate inputs (e.g. all matches on a line): no vote
-            _, mask = cv2.findFundamentalMat(p0[i0.numpy()], p1[i1.numpy()], cv2.USAC_MAGSAC, ransac_px,
-                                             0.999, 2000)
+            _, mask = cv2.findFundamentalMat(f0[0][i0], f1[0][i1], cv2.USAC_MAGSAC, ransac_px, 0.999, 2000)
         except cv2.error as e:
             log.debug("orientation: fundamental matrix failed (%s)", error_line(e))
             return 0
         return 0 if mask is None else int(mask.sum())
+
+    def turn_inliers(self, f0, turned, ransac_px: float, min_inliers: int, margin: float) -> list:
+        """Inliers of `f0` against `turned` (the other image's features at each turn), with RANSAC
+        run only where it can change the vote: turns in decreasing order of their match counts, an
+        upper bound on their inliers, stopping once the best so far has `min_inliers` and `margin`
+        times both the runner-up so far and the next turn's match count (the vote is then decided),
+        or once no turn left has `min_inliers` matches and none so far had them (no vote). A turn
+        not estimated is None. The vote is the one all four estimates give; an upright pair of
+        overlapping views usually needs one RANSAC instead of four."""
+        matches = [self.matches(f0, f1) for f1 in turned]
+        counts = [len(m[0]) for m in matches]
+        scores: list = [None] * len(turned)
+        for k in sorted(range(len(turned)), key=lambda k: -counts[k]):
+            known = sorted((v for v in scores if v is not None), reverse=True) + [0, 0]
+            if known[0] >= min_inliers and known[0] >= margin * max(known[1], counts[k], 1):
+                break
+            if known[0] < min_inliers and counts[k] < min_inliers:
+                break
+            scores[k] = self.inliers(f0, turned[k], ransac_px, matches[k])
+        return scores
 
 
 def estimate_rotations(names: Sequence[str], load: Callable[[str], np.ndarray],
@@ -168,9 +195,10 @@ def estimate_rotations(names: Sequence[str], load: Callable[[str], np.ndarray],
     ransac_px = float(settings.ransac_px) * int(settings.resize_max) / 320.0
     edges = []
     for a, b in tqdm(pairs, desc="orientation pairs", unit="pair", disable=not progress):
-        s = [xfeat.inliers(feats[a, 0], feats[b, k], ransac_px) for k in range(4)]
-        order = np.argsort(s)[::-1]
-        best, second = s[order[0]], s[order[1]]
+        s = xfeat.turn_inliers(feats[a, 0], [feats[b, k] for k in range(4)], ransac_px,
+                               int(settings.min_inliers), float(settings.margin))
+        order = np.argsort([-1 if v is None else v for v in s])[::-1]
+        best, second = (s[order[0]] or 0), (s[order[1]] or 0)
         if best >= settings.min_inliers and best >= settings.margin * max(second, 1):
             edges.append((best, a, b, int(order[0]), s))
     # maximum spanning tree (Kruskal): rot[n] is relative to the group's root until normalised
