@@ -49,12 +49,15 @@ def test_table_ratios_fits_and_files(perf):
     assert e["ratio"] == pytest.approx(e["dfsfm_seconds"] / e["sift_seconds"])
     assert 0 < e["coarse_ratio"] < e["ratio"]
     assert e["matching_pairs_per_s"] > 0 and e["refiner_obs_per_s"] > 0 and e["ba_ms_per_1000_obs"] > 0
+    # bundle adjustment's resident memory per observation (sampled: a short adjustment may show none)
+    assert 0 <= e["ba_bytes_per_obs"] < 2 ** 20 and not e["sift_failed"]
     assert "matching ~ views^b" in result["fits"] and "refinement ~ observations^b" in result["fits"]
     assert result["machine"]["cores"] >= 1 and result["machine"]["torch_threads"] >= 1
     assert result["machine"]["cpu_auto_precision"] in ("mixed", "float32")
     files = result["files"]
     rows = list(csv.reader(open(files["perf.csv"])))
     assert rows[0][:4] == ["scene", "views", "pairs_mode", "method"] and len(rows) == 5
+    assert "ba_bytes_per_observation" in rows[0]
     md = Path(files["perf.md"]).read_text()
     assert "dfsfm/sift" in md and "machine:" in md and "growth over the synthetic series" in md
     assert json.loads(Path(files["perf.json"]).read_text())["table"] == result["table"]
@@ -69,3 +72,43 @@ def test_bad_perf_options_exit_nonzero(tmp_path):
                           f"perf.scenes=[{tmp_path}/none]", f"output={tmp_path}/o"],
                          capture_output=True, text=True, cwd=ROOT)
     assert res.returncode == 1 and "is not a folder of images" in res.stderr + res.stdout
+
+
+def test_a_failed_reference_is_timed_and_marked():
+    from dfsfm.eval.perf import perf_markdown, summarize
+
+    def row(method, status, seconds):
+        return {"scene": "poor", "pairs_mode": "exhaustive", "views": 4, "method": method, "status": status,
+                "wall_seconds": seconds, "coarse_seconds": seconds / 2, "stages": {"matching": 1.0}, "pairs": 6,
+                "refined_observations": 100, "refinement_parts": {"refiner": 0.5, "bundle_adjustment": 0.1},
+                "refinement_seconds": 1.0, "peak_memory_mb": 10.0, "registered": 4, "ba_bytes_per_observation": 500.0}
+
+    rows = [row("dfsfm", "ok", 12.0), row("sift", "failed", 2.0), row("sift", "failed", 4.0)]
+    (e,) = summarize(rows, ["dfsfm", "sift"])
+    assert e["sift_failed"] and not e["dfsfm_failed"] and e["sift_seconds"] == 3.0
+    assert e["ratio"] == pytest.approx(4.0) and e["ba_bytes_per_obs"] == 500.0
+    md = perf_markdown({"table": [e], "machine": {"cpu": "x", "cores": 2, "torch": "t", "torch_threads": 2,
+                                                  "cuda": None}, "fits": {}}, ["dfsfm", "sift"])
+    assert "3.0 (fails)" in md and "| 4.00 |" in md
+    # a failed first method gets no ratio
+    (e,) = summarize([row("dfsfm", "failed", 12.0), row("sift", "ok", 2.0)], ["dfsfm", "sift"])
+    assert e["dfsfm_failed"] and "ratio" not in e
+
+
+def test_peak_memory_sees_a_transient_allocation():
+    import time
+
+    import numpy as np
+
+    from dfsfm.sfm.stages import PeakMemory, StageLog
+
+    with PeakMemory(0.005) as memory:
+        block = np.ones(200 * 2 ** 20 // 8)  # 200 MB, touched, held while the sampler runs
+        time.sleep(0.1)
+        del block
+    assert memory.added >= 150 * 2 ** 20 and memory.peak >= memory.start
+    log = StageLog()
+    with pytest.raises(ValueError):
+        with log.stage("broken"):
+            raise ValueError("x")
+    assert log.stages["broken"]["seconds"] >= 0 and log.stages["broken"]["peak_memory_mb"] > 0

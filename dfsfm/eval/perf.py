@@ -148,6 +148,8 @@ def _row(scene: dict, method: str, repeat: int, cfg: DictConfig, run: Path, prog
     row["refinement_parts"] = parts
     row["refinement_peak_memory_mb"] = max((stages[f"refine_iter{h['iteration']}"]["peak_memory_mb"] for h in hist),
                                            default=None)
+    row["ba_bytes_per_observation"] = max((h["ba_peak_bytes_per_observation"] for h in hist
+                                           if "ba_peak_bytes_per_observation" in h), default=None)
     row["observations"] = (summary.get("coarse") or {}).get("observations")
     return row
 
@@ -159,21 +161,25 @@ def _median(values):
 
 def summarize(rows: list[dict], methods: list[str]) -> list[dict]:
     """Medians per (scene, pairs mode): each method's wall time, and the first method's ratios to
-    the last (by default dfsfm to COLMAP SIFT), its matching rate and refinement rates."""
+    the last (by default dfsfm to COLMAP SIFT), its matching rate and refinement rates. A method
+    whose every run failed (SIFT on views it cannot match) still gets the median time those runs
+    took and `<method>_failed`; the ratios are then to that time, the cost of trying it."""
     base, ref = methods[0], methods[-1]
     out = []
     keys = sorted({(r["scene"], r["pairs_mode"], r["views"]) for r in rows}, key=lambda k: (k[2], k[0], k[1]))
     for scene, mode, views in keys:
-        mine = {m: [r for r in rows if (r["scene"], r["pairs_mode"], r["method"]) == (scene, mode, m)
-                    and r["status"] == "ok"] for m in methods}
+        runs = {m: [r for r in rows if (r["scene"], r["pairs_mode"], r["method"]) == (scene, mode, m)] for m in methods}
+        mine = {m: [r for r in rs if r["status"] == "ok"] or [r for r in rs if r["status"] == "failed"]
+                for m, rs in runs.items()}
         entry = {"scene": scene, "pairs_mode": mode, "views": views}
         for m in methods:
             entry[f"{m}_seconds"] = _median([r["wall_seconds"] for r in mine[m]])
+            entry[f"{m}_failed"] = bool(mine[m]) and all(r["status"] != "ok" for r in mine[m])
         b, s = mine[base], mine[ref]
-        if b and s and base != ref:
+        if b and s and base != ref and not entry[f"{base}_failed"]:
             entry["ratio"] = entry[f"{base}_seconds"] / entry[f"{ref}_seconds"]
             entry["coarse_ratio"] = _median([r["coarse_seconds"] for r in b]) / entry[f"{ref}_seconds"]
-        if b:
+        if b and not entry[f"{base}_failed"]:
             match = _median([r["stages"].get("matching") for r in b])
             entry["pairs"] = b[0]["pairs"]
             entry["matching_pairs_per_s"] = b[0]["pairs"] / match if match and b[0]["pairs"] else None
@@ -185,6 +191,7 @@ def summarize(rows: list[dict], methods: list[str]) -> list[dict]:
             entry["refinement_obs_per_s"] = obs / refine if obs and refine else None
             ba = _median([r["refinement_parts"].get("bundle_adjustment") for r in b])
             entry["ba_ms_per_1000_obs"] = 1000 * ba / (obs / 1000) if obs and ba else None
+            entry["ba_bytes_per_obs"] = _median([r.get("ba_bytes_per_observation") for r in b])
             entry["peak_memory_mb"] = _median([r["peak_memory_mb"] for r in b])
             entry["registered"] = b[0]["registered"]
         out.append(entry)
@@ -226,14 +233,15 @@ def perf_markdown(result: dict, methods: list[str]) -> str:
     base, ref = methods[0], methods[-1]
     head = (["scene", "views", "pairs"] + [f"{m} s" for m in methods]
             + [f"{base}/{ref}", f"coarse/{ref}", "matching pairs/s", "refined obs", "refiner obs/s",
-               "refinement obs/s", "BA ms/1000 obs", "peak MB"])
+               "refinement obs/s", "BA ms/1000 obs", "BA B/obs", "peak MB"])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for e in result["table"]:
-        cells = [e["scene"], str(e["views"]), e["pairs_mode"]] + [_fmt(e.get(f"{m}_seconds")) for m in methods]
+        cells = [e["scene"], str(e["views"]), e["pairs_mode"]] + [
+            _fmt(e.get(f"{m}_seconds")) + (" (fails)" if e.get(f"{m}_failed") else "") for m in methods]
         cells += [_fmt(e.get("ratio"), 2), _fmt(e.get("coarse_ratio"), 2), _fmt(e.get("matching_pairs_per_s"), 2),
                   _fmt(e.get("refined_observations")), _fmt(e.get("refiner_obs_per_s"), 0),
                   _fmt(e.get("refinement_obs_per_s"), 0), _fmt(e.get("ba_ms_per_1000_obs"), 0),
-                  _fmt(e.get("peak_memory_mb"), 0)]
+                  _fmt(e.get("ba_bytes_per_obs"), 0), _fmt(e.get("peak_memory_mb"), 0)]
         lines.append("| " + " | ".join(cells) + " |")
     m = result["machine"]
     lines += ["", f"machine: {m['cpu']}, {m['cores']} cores, torch {m['torch']} with {m['torch_threads']} "
@@ -252,12 +260,13 @@ def write_perf(result: dict, folder: Path) -> dict:
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(["scene", "views", "pairs_mode", "method", "repeat", "status", "wall_seconds", "coarse_seconds",
-                "refinement_seconds", "peak_memory_mb", "pairs", "registered", "observations", "refined_observations"]
+                "refinement_seconds", "peak_memory_mb", "pairs", "registered", "observations", "refined_observations",
+                "ba_bytes_per_observation"]
                + [f"stage_{s}" for s in stage_names] + [f"refinement_{p}" for p in part_names])
     for r in result["rows"]:
         w.writerow([r["scene"], r["views"], r["pairs_mode"], r["method"], r["repeat"], r["status"], r["wall_seconds"],
                     r["coarse_seconds"], r["refinement_seconds"], r["peak_memory_mb"], r["pairs"], r["registered"],
-                    r["observations"], r["refined_observations"]]
+                    r["observations"], r["refined_observations"], r.get("ba_bytes_per_observation")]
                    + [r["stages"].get(s) for s in stage_names] + [r["refinement_parts"].get(p) for p in part_names])
     for name, text in (("perf.csv", buf.getvalue()), ("perf.md", perf_markdown(result, methods)),
                        ("perf.json", json.dumps({k: v for k, v in result.items() if k != "files"}, indent=2))):

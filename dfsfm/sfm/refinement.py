@@ -29,6 +29,7 @@ from tqdm import tqdm
 
 from ..models.refiner import FeatureMap
 from .options import require
+from .stages import PeakMemory
 
 log = logging.getLogger("dfsfm")
 
@@ -493,12 +494,17 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
         finally:
             split[part] = split.get(part, 0.0) + time.perf_counter() - t0
 
+    ba_memory = [0.0]  # the iteration's largest memory added by one bundle adjustment, bytes per observation
+
     def bundle_adjust():
-        with timed("bundle_adjustment"):
+        observations = int(rec.compute_num_observations())
+        with timed("bundle_adjustment"), PeakMemory(0.01) as memory:
             colmap.bundle_adjust(rec, refine_poses=not fix_poses, refine_intrinsics=not fix_intrinsics,
                                  max_iterations=settings.ba_max_iterations,
                                  function_tolerance=settings.ba_function_tolerance, num_threads=num_threads,
                                  refine_distortion=refine_distortion)
+        if observations:
+            ba_memory[0] = max(ba_memory[0], memory.added / observations)
 
     for it in range(settings.iterations):
         with stages.stage(f"refine_iter{it}"):
@@ -554,8 +560,10 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
                 break
             stat.update({"ta_added_observations": int(added), "filtered_observations": int(removed),
                          **colmap.reconstruction_stats(rec),
-                         "seconds_by_part": {k: round(v, 3) for k, v in split.items()}})
+                         "seconds_by_part": {k: round(v, 3) for k, v in split.items()},
+                         "ba_peak_bytes_per_observation": round(ba_memory[0], 1)})
             split.clear()
+            ba_memory[0] = 0.0
             colmap.replace_model(rec, out_dir / f"refined_iter{it}")
         stat.update(stages.stages[f"refine_iter{it}"])
         stat["seconds_per_1000_tracks"] = (stat["seconds"] / max(stat.get("tracks", rec.num_points3D()), 1) * 1000)

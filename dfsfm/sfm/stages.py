@@ -45,6 +45,37 @@ def fault_point(point: str) -> None:
         os.kill(os.getpid(), signal.SIGKILL)
 
 
+class PeakMemory:
+    """Peak resident memory of the process while a ``with`` block runs, sampled every `interval`
+    seconds on a thread (and at both ends): `start` and `peak` in bytes, `added` = peak - start."""
+
+    def __init__(self, interval: float = 0.05):
+        self.interval = float(interval)
+        self.start = self.peak = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _sample(self):
+        while not self._stop.wait(self.interval):
+            self.peak = max(self.peak, _rss_bytes())
+
+    def __enter__(self) -> "PeakMemory":
+        self.start = self.peak = _rss_bytes()
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._sample, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, _rss_bytes())
+
+    @property
+    def added(self) -> int:
+        return max(0, self.peak - self.start)
+
+
 @dataclass
 class StageLog:
     stages: dict = field(default_factory=dict)
@@ -53,21 +84,11 @@ class StageLog:
     def stage(self, name: str):
         """Time a stage and sample its peak resident memory."""
         fault_point(name)
-        peak = [_rss_bytes()]
-        stop = threading.Event()
-
-        def sample():
-            while not stop.wait(0.05):
-                peak[0] = max(peak[0], _rss_bytes())
-
-        t = threading.Thread(target=sample, daemon=True)
-        t.start()
         start = time.perf_counter()
+        memory = PeakMemory()
         try:
-            yield
-        finally:
-            stop.set()
-            t.join()
-            peak[0] = max(peak[0], _rss_bytes())
+            with memory:
+                yield
+        finally:  # a stage that raised is recorded too
             self.stages[name] = {"seconds": round(time.perf_counter() - start, 3),
-                                 "peak_memory_mb": round(peak[0] / 2 ** 20, 1)}
+                                 "peak_memory_mb": round(memory.peak / 2 ** 20, 1)}
