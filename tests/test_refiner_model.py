@@ -52,6 +52,31 @@ def test_feature_map_patches_equal_extract_patches_inside_and_across_the_border(
 
 
 @pytest.mark.parametrize("transformer", [False, True])
+@pytest.mark.parametrize("search", [1, 3])
+def test_match_maps_equals_match_on_gathered_patches(transformer, search):
+    """`match_maps` (patches sampled and correlated image by image, in blocks; padding slots; points
+    outside the maps) gives what `match` on the whole gathered batch gives."""
+    from dfsfm.models.refiner import gather_patches
+
+    torch.manual_seed(1)
+    net = build_refiner("disk", dim=16, fusion="linear", pretrained=False, train_backbone=False, patch=9,
+                        search=search, use_transformer=transformer, pos_scale=0.3).eval()
+    rng = np.random.default_rng(1)
+    maps = {i: FeatureMap(torch.randn(16, 20 + i, 30), torch.float32) for i in range(3)}
+    T, V = 40, 4
+    slot = rng.integers(0, 3, (T, V))
+    slot[:, 2:][rng.random((T, V - 2)) < 0.3] = -1  # padding views
+    loc = torch.as_tensor(rng.uniform(-4, 33, (T, V, 2)), dtype=torch.float32)  # some patches leave the map
+    valid = torch.as_tensor(slot >= 0)
+    with torch.no_grad():
+        want = net.match(gather_patches(maps, slot, loc, 9), loc, valid, tokens=True)
+        got = net.match_maps(maps, slot, loc, valid, block=7)
+    for field in ("candidate_mean", "candidate_variance"):
+        torch.testing.assert_close(getattr(got, field), getattr(want, field), atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(got.heatmaps, want.heatmaps, atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("transformer", [False, True])
 def test_match_on_token_maps_equals_match_on_feature_patches(transformer):
     """`token_features` + `match(tokens=True)` (inference) gives what `match` on the backbone's
     feature patches gives (training); without the transformer, the direct cosine read-out equals

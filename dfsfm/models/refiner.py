@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from einops import rearrange
@@ -328,6 +329,22 @@ class FeatureMap:
         return out
 
 
+def gather_patches(maps: dict, slot_img: np.ndarray, locations: torch.Tensor, p: int) -> torch.Tensor:
+    """Patches `(S, V, p, p, C)` of the slots `slot_img (S, V)` (keys of `maps`, `FeatureMap`s; -1:
+    padding, zeros) at `locations (S, V, 2)` (feature-map pixels)."""
+    S, V = slot_img.shape
+    C = next(iter(maps.values())).channels
+    device = locations.device
+    batch = torch.empty(S * V, p, p, C, device=device)
+    flat_img = slot_img.reshape(-1)
+    flat_loc = locations.reshape(-1, 2)
+    batch[torch.as_tensor(np.flatnonzero(flat_img < 0), device=device)] = 0
+    for iid in np.unique(flat_img[flat_img >= 0]):
+        at = torch.as_tensor(np.flatnonzero(flat_img == iid), device=device)
+        batch[at] = maps[int(iid)].patches(flat_loc[at], p)
+    return batch.reshape(S, V, p, p, C)
+
+
 class MultiViewRefiner(nn.Module):
     """Backbone + multi-view transformer + correlation head. `use_transformer=False` correlates the
     backbone features directly (ablation); `search=1` disables the reference-location search.
@@ -393,15 +410,12 @@ class MultiViewRefiner(nn.Module):
               tokens: bool = False) -> RefinerOutput:
         """The transformer and correlation head on already extracted `patches (T, V, p, p, C)` of
         `features` (`tokens=True`: of `token_features`)."""
-        p, w, m = self.p, self.w, self.p * self.p
+        m = self.p * self.p
         T, V = valid.shape
         flat = rearrange(patches, "t v y x c -> t v (y x) c")
         if not tokens:
             flat = self.backbone.tokens(flat)
-        # candidate reference locations: the central w x w tokens of the reference patch
-        r = torch.arange(w, device=patches.device) - w // 2
-        cy, cx = torch.meshgrid(r, r, indexing="ij")
-        cand = ((cy + p // 2) * p + (cx + p // 2)).reshape(-1)  # (w*w,)
+        cand, _, _ = self.candidate_cells(patches.device)  # the central w x w tokens of the reference patch
         if self.transformer is not None:
             tok = flat + self.pos
             ref, query = tok[:, 0], rearrange(tok[:, 1:], "t q m c -> t (q m) c")
@@ -412,9 +426,56 @@ class MultiViewRefiner(nn.Module):
             logits = torch.einsum("tkc,tqmc->tkqm", cand_feat, query)
         else:
             logits = _cosine_to_candidates(flat[:, 0, cand] + self.pos[cand], flat[:, 1:], self.pos)
+        return self.read_out(logits, locations, valid)
+
+    def match_maps(self, maps: dict, slot_img: np.ndarray, locations: torch.Tensor,
+                   valid: torch.Tensor, block: int = 512) -> RefinerOutput:
+        """`match` of the patches at `locations (T, V, 2)` (feature-map pixels) of the slots'
+        images `slot_img (T, V)` (keys of `maps`, `FeatureMap`s of `token_features`; -1: padding),
+        sampled from the maps here. Without the transformer each query patch is correlated as soon
+        as it is sampled, image by image and `block` patches at a time, and of the reference only its
+        w x w candidate tokens are sampled: no (T, V, p, p, C) batch is formed, and the logits equal
+        `match`'s. With the transformer the batch is gathered and passed to `match`."""
+        if self.transformer is not None:
+            return self.match(gather_patches(maps, slot_img, locations, self.p), locations, valid, tokens=True)
+        p, w, m = self.p, self.w, self.p * self.p
+        T, V = slot_img.shape
+        cand, _, _ = self.candidate_cells()
+        pos = self.pos.detach().float()
+        c = F.normalize(gather_patches(maps, slot_img[:, :1], locations[:, :1], w).reshape(T, w * w, -1)
+                        + pos[cand], dim=-1)  # (T, K, C)
+        c_pos = torch.einsum("tkc,mc->tkm", c, pos)
+        pos_sq = pos.pow(2).sum(-1)
+        # a padding query (zero tokens) correlates only with the position encoding, as in `match`
+        logits = (c_pos / pos_sq.clamp_min(1e-24).sqrt())[:, :, None].repeat(1, 1, max(V - 1, 0), 1)
+        queries = slot_img[:, 1:]
+        for iid in np.unique(queries[queries >= 0]):
+            t_all, q_all = np.nonzero(queries == iid)
+            for b0 in range(0, len(t_all), block):
+                t = torch.as_tensor(t_all[b0:b0 + block])
+                q = torch.as_tensor(q_all[b0:b0 + block])
+                tok = maps[int(iid)].patches(locations[t, q + 1], p).reshape(len(t), m, -1) + pos  # (n, m, C)
+                dot = torch.einsum("nkc,nmc->nkm", c[t], tok)
+                logits[t, :, q] = dot / tok.square().sum(-1).clamp_min(1e-24).sqrt()[:, None]
+        return self.read_out(logits, locations, valid)
+
+    def candidate_cells(self, device=None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The w x w reference candidates: their cells in the p x p patch `(K,)` (row-major) and
+        their x and y offsets from the centre `(K,)` each."""
+        p, w = self.p, self.w
+        r = torch.arange(w, device=device) - w // 2
+        cy, cx = torch.meshgrid(r, r, indexing="ij")
+        return ((cy + p // 2) * p + (cx + p // 2)).reshape(-1), cx.reshape(-1), cy.reshape(-1)
+
+    def read_out(self, logits: torch.Tensor, locations: torch.Tensor, valid: torch.Tensor) -> RefinerOutput:
+        """Heatmaps, their read-out and the reference search from the correlation `logits (T, K, Q, m)`
+        of the K candidate reference tokens with the m cells of each of the Q query patches."""
+        p, w, m = self.p, self.w, self.p * self.p
+        T, V = valid.shape
+        _, cx, cy = self.candidate_cells(logits.device)
         logits = logits / self.log_temperature.exp()
         prob = logits.softmax(dim=-1)  # (T, K, Q, m)
-        g = torch.arange(p, device=patches.device, dtype=locations.dtype) - p // 2
+        g = torch.arange(p, device=logits.device, dtype=locations.dtype) - p // 2
         gy, gx = torch.meshgrid(g, g, indexing="ij")
         grid = torch.stack([gx.reshape(-1), gy.reshape(-1)], -1)  # (m, 2)
         mean = torch.einsum("tkqm,md->tkqd", prob, grid)
@@ -429,7 +490,7 @@ class MultiViewRefiner(nn.Module):
         offsets = torch.stack([cx.reshape(-1), cy.reshape(-1)], -1).to(locations.dtype)  # (K, 2)
 
         def track(k):
-            idx = torch.arange(T, device=patches.device)
+            idx = torch.arange(T, device=logits.device)
             q_loc = locations[:, 1:] + mean[idx, k]
             r_loc = locations[:, :1] + offsets[k][:, None]
             v = torch.cat([var.new_zeros(T, 1), var[idx, k]], dim=1)

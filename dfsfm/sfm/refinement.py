@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from ..models.refiner import FeatureMap
+from ..models.refiner import FeatureMap, gather_patches
 from .options import require
 from .stages import PeakMemory
 
@@ -307,8 +307,11 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
             sel = order[b0:b0 + batch_tracks]
             vb = int(lengths[sel].max())
             sel_t = torch.as_tensor(sel, device=device)
-            batch = _gather_batch(maps, slot_img[sel, :vb], loc_t[sel_t, :vb], net.p, device)
-            out = net.match(batch, loc_t[sel_t, :vb], valid_t[sel_t, :vb], tokens=True)
+            if hasattr(net, "match_maps"):  # the learned refiner samples its patches itself
+                out = net.match_maps(maps, slot_img[sel, :vb], loc_t[sel_t, :vb], valid_t[sel_t, :vb])
+            else:
+                batch = gather_patches(maps, slot_img[sel, :vb], loc_t[sel_t, :vb], net.p)
+                out = net.match(batch, loc_t[sel_t, :vb], valid_t[sel_t, :vb], tokens=True)
             cand_mean[sel, :, :vb - 1] = out.candidate_mean.cpu().double()
             cand_var[sel, :, :vb - 1] = out.candidate_variance.cpu().double()
             cand_cost[sel, :, :vb - 1] = out.candidate_cost.cpu().double()
@@ -335,22 +338,6 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
         variance[q_obs] = q_var[qv] / q_sc ** 2
     bar.close()
     return refined, variance
-
-
-def _gather_batch(maps: dict[int, FeatureMap], slot_img: np.ndarray, loc: torch.Tensor, p: int,
-                  device) -> torch.Tensor:
-    """Patches `(S, V, p, p, C)` of the slots `slot_img (S, V)` (image ids, -1: padding, zeros) at
-    `loc (S, V, 2)` (feature-map pixels) from their images' token maps."""
-    S, V = slot_img.shape
-    C = next(iter(maps.values())).channels
-    batch = torch.empty(S * V, p, p, C, device=device)
-    flat_img = slot_img.reshape(-1)
-    flat_loc = loc.reshape(-1, 2)
-    batch[torch.as_tensor(np.flatnonzero(flat_img < 0), device=device)] = 0
-    for iid in np.unique(flat_img[flat_img >= 0]):
-        at = torch.as_tensor(np.flatnonzero(flat_img == iid), device=device)
-        batch[at] = maps[int(iid)].patches(flat_loc[at], p)
-    return batch.reshape(S, V, p, p, C)
 
 
 SHIFT_BINS_PX = np.arange(0.0, 8.01, 0.25)  # the histogram of keypoint shifts in summary.json
