@@ -53,9 +53,11 @@ def test_feature_map_patches_equal_extract_patches_inside_and_across_the_border(
 
 @pytest.mark.parametrize("transformer", [False, True])
 @pytest.mark.parametrize("search", [1, 3])
-def test_match_maps_equals_match_on_gathered_patches(transformer, search):
+def test_match_maps_equals_the_explicit_correlation(transformer, search):
     """`match_maps` (patches sampled and correlated image by image, in blocks; padding slots; points
-    outside the maps) gives what `match` on the whole gathered batch gives."""
+    outside the maps) gives the cosine of the encoded tokens, computed here in float64 from the
+    gathered patches; with the transformer it is `match` on them. (`match`'s own cosine expands
+    |q + e|^2 and differs from float64 by up to ~2e-4, with the allocator's alignment.)"""
     from dfsfm.models.refiner import gather_patches
 
     torch.manual_seed(1)
@@ -69,11 +71,19 @@ def test_match_maps_equals_match_on_gathered_patches(transformer, search):
     loc = torch.as_tensor(rng.uniform(-4, 33, (T, V, 2)), dtype=torch.float32)  # some patches leave the map
     valid = torch.as_tensor(slot >= 0)
     with torch.no_grad():
-        want = net.match(gather_patches(maps, slot, loc, 9), loc, valid, tokens=True)
+        patches = gather_patches(maps, slot, loc, 9)
         got = net.match_maps(maps, slot, loc, valid, block=7)
-    for field in ("candidate_mean", "candidate_variance"):
+        if transformer:
+            want = net.match(patches, loc, valid, tokens=True)
+        else:
+            tok = patches.flatten(2, 3).double() + net.pos.double()
+            cand, _, _ = net.candidate_cells()
+            cos = torch.einsum("tkc,tqmc->tkqm", torch.nn.functional.normalize(tok[:, 0, cand], dim=-1),
+                               torch.nn.functional.normalize(tok[:, 1:], dim=-1))
+            want = net.read_out(cos.float(), loc, valid)
+    for field in ("candidate_mean", "candidate_variance", "candidate_cost"):
         torch.testing.assert_close(getattr(got, field), getattr(want, field), atol=1e-4, rtol=1e-4)
-    torch.testing.assert_close(got.heatmaps, want.heatmaps, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(got.locations, want.locations)
 
 
 @pytest.mark.parametrize("transformer", [False, True])

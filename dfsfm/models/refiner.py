@@ -62,7 +62,8 @@ class CNNBackbone(nn.Module):
 
 class HeadConv2d(nn.Conv2d):
     """A convolution that may run in bfloat16 (`bfloat16 = True`): input, weights and bias rounded
-    to bfloat16 (oneDNN accumulates in float32), the bfloat16 result returned as float32. Used for
+    to bfloat16 (oneDNN accumulates in float32), the bfloat16 result returned as float32 (as
+    bfloat16 while `folded`: the token map that `FeatureMap` turns into float16 rows). Used for
     DISK's last, full-resolution layer (80 -> 129 channels, 5 x 5: about three quarters of the
     U-Net's arithmetic), where this keeps the descriptors within ~0.35 % of float32, while the
     whole U-Net under bfloat16 autocast drifts by ~13 % (the rounding compounds through the
@@ -87,7 +88,10 @@ class HeadConv2d(nn.Conv2d):
         # channels last also for speed: oneDNN's bfloat16 convolution is ~3x faster on it than on NCHW
         x = x.bfloat16().contiguous(memory_format=torch.channels_last)
         bias = None if bias is None else bias.bfloat16()
-        return self._conv_forward(x, weight.bfloat16(), bias).float()
+        out = self._conv_forward(x, weight.bfloat16(), bias)
+        # folded (a token map for `FeatureMap`, which keeps float16 rows): bfloat16 as computed, one
+        # pass over the full-resolution map fewer; else float32 for the layers after
+        return out if self.folded is not None else out.float()
 
 
 class DiskBackbone(nn.Module):
@@ -141,7 +145,8 @@ class DiskBackbone(nn.Module):
         return self.project(patches) if self.fusion == "linear" else patches
 
     def token_features(self, images: torch.Tensor) -> torch.Tensor:
-        """`tokens` of `forward(images)` as a (B, dim, H, W) map, channels last in memory. With the
+        """`tokens` of `forward(images)` as a (B, dim, H, W) map, channels last in memory (bfloat16
+        when the head ran in bfloat16, `HeadConv2d`; float32 otherwise). With the
         linear fusion the token map is folded into the U-Net's last convolution (both are linear:
         one convolution of `project.weight @ head.weight` instead of 129 channels and a per-pixel
         projection after)."""
@@ -295,7 +300,8 @@ class FeatureMap:
         f = features[0] if features.dim() == 4 else features
         C, H, W = f.shape
         self.height, self.width, self.channels = int(H), int(W), int(C)
-        self.rows = f.new_zeros(H * W + 1, C, dtype=dtype)
+        self.rows = f.new_empty(H * W + 1, C, dtype=dtype)
+        self.rows[-1] = 0
         self.rows[:-1].view(H, W, C).copy_(f.permute(1, 2, 0))
 
     @property

@@ -194,8 +194,9 @@ class FeatureMemo:
         return self.items[name]
 
     def put(self, name: str, feats: torch.Tensor, s: float) -> FeatureMap:
-        """Store `feats (1, C, H, W)` as a float16 `FeatureMap` (when it fits) and return it."""
-        fmap = FeatureMap(feats)
+        """Store `feats (1, C, H, W)` as a float16 `FeatureMap` (bfloat16 ones as they are: exact,
+        and no conversion pass) when it fits, and return it."""
+        fmap = FeatureMap(feats, torch.bfloat16 if feats.dtype == torch.bfloat16 else torch.float16)
         if fmap.nbytes <= self.max_bytes:
             self.items[name] = (fmap, s)
             self.bytes += fmap.nbytes
@@ -218,7 +219,7 @@ class FeatureMemo:
         x, s = _to_tensor(load_image(name), max_edge, device)
         with feature_precision(net, resolve_precision(self.precision, x.device), x.device.type):
             computed = net.token_features(x)
-        fmap = self.put(name, computed.float(), s)
+        fmap = self.put(name, computed, s)  # any float dtype: FeatureMap converts once
         if timings is not None:
             timings["features"] = timings.get("features", 0.0) + time.perf_counter() - t0
         return fmap, s
