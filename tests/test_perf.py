@@ -102,11 +102,18 @@ def test_peak_memory_sees_a_transient_allocation():
 
     from dfsfm.sfm.stages import PeakMemory, StageLog
 
-    with PeakMemory(0.005) as memory:
-        block = np.ones(200 * 2 ** 20 // 8)  # 200 MB, touched, held while the sampler runs
+    for heap in (False, True):
+        with PeakMemory(0.005, heap=heap) as memory:
+            block = np.ones(200 * 2 ** 20 // 8)  # 200 MB, touched, held while the sampler runs
+            time.sleep(0.1)
+            del block
+        assert memory.added >= 150 * 2 ** 20 and memory.peak >= memory.start
+    # freed and allocated again: the resident size may stay, the heap count sees it each time
+    with PeakMemory(0.005, heap=True) as again:
+        block = np.ones(200 * 2 ** 20 // 8)
         time.sleep(0.1)
         del block
-    assert memory.added >= 150 * 2 ** 20 and memory.peak >= memory.start
+    assert again.used in ("heap", "resident") and again.added >= 150 * 2 ** 20
     log = StageLog()
     with pytest.raises(ValueError):
         with log.stage("broken"):

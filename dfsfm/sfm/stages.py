@@ -3,6 +3,7 @@ points of the crash tests."""
 
 from __future__ import annotations
 
+import ctypes
 import os
 import threading
 import time
@@ -45,22 +46,50 @@ def fault_point(point: str) -> None:
         os.kill(os.getpid(), signal.SIGKILL)
 
 
-class PeakMemory:
-    """Peak resident memory of the process while a ``with`` block runs, sampled every `interval`
-    seconds on a thread (and at both ends): `start` and `peak` in bytes, `added` = peak - start."""
+class _MallInfo2(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_size_t) for name in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                                     "fsmblks", "uordblks", "fordblks", "keepcost")]
 
-    def __init__(self, interval: float = 0.05):
+
+def _heap_reader():
+    """glibc's `mallinfo2` as a function giving the bytes malloc has handed out and not taken back
+    (all arenas, mmapped chunks included), or None where there is no glibc 2.33+."""
+    try:
+        fn = ctypes.CDLL(None).mallinfo2
+    except (AttributeError, OSError):
+        return None
+    fn.restype = _MallInfo2
+
+    def heap_bytes() -> int:
+        info = fn()
+        return int(info.uordblks + info.hblkhd)
+    return heap_bytes
+
+
+_heap_bytes = _heap_reader()
+
+
+class PeakMemory:
+    """Peak memory while a ``with`` block runs, sampled every `interval` seconds on a thread (and
+    at both ends): `start` and `peak` in bytes, `added` = peak - start. By default the process's
+    resident memory; `heap=True` the bytes malloc has handed out (glibc's `mallinfo2`; resident
+    memory without glibc), which also counts a library's allocations that reuse memory the process
+    freed earlier and so keeps resident (`used`: which one was measured)."""
+
+    def __init__(self, interval: float = 0.05, heap: bool = False):
         self.interval = float(interval)
+        self._read = _heap_bytes if heap and _heap_bytes is not None else _rss_bytes
+        self.used = "heap" if self._read is not _rss_bytes else "resident"
         self.start = self.peak = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
     def _sample(self):
         while not self._stop.wait(self.interval):
-            self.peak = max(self.peak, _rss_bytes())
+            self.peak = max(self.peak, self._read())
 
     def __enter__(self) -> "PeakMemory":
-        self.start = self.peak = _rss_bytes()
+        self.start = self.peak = self._read()
         self._stop.clear()
         self._thread = threading.Thread(target=self._sample, daemon=True)
         self._thread.start()
@@ -69,7 +98,7 @@ class PeakMemory:
     def __exit__(self, *exc) -> None:
         self._stop.set()
         self._thread.join()
-        self.peak = max(self.peak, _rss_bytes())
+        self.peak = max(self.peak, self._read())
 
     @property
     def added(self) -> int:
