@@ -102,20 +102,25 @@ def test_peak_memory_sees_a_transient_allocation():
 
     from dfsfm.sfm.stages import PeakMemory, StageLog
 
-    for heap in (False, True):
-        with PeakMemory(0.005, heap=heap) as memory:
-            block = np.ones(200 * 2 ** 20 // 8)  # 200 MB, touched, held while the sampler runs
-            time.sleep(0.1)
-            del block
-        assert memory.added >= 150 * 2 ** 20 and memory.peak >= memory.start
-    # freed and allocated again: the resident size may stay, the heap count sees it each time
-    with PeakMemory(0.005, heap=True) as again:
-        block = np.ones(200 * 2 ** 20 // 8)
+    with PeakMemory(0.005) as memory:
+        block = np.ones(200 * 2 ** 20 // 8)  # 200 MB, touched, held while the sampler runs
         time.sleep(0.1)
         del block
-    assert again.used in ("heap", "resident") and again.added >= 150 * 2 ** 20
+    assert memory.added >= 150 * 2 ** 20 and memory.peak >= memory.start and memory.used == "sampled"
     log = StageLog()
     with pytest.raises(ValueError):
         with log.stage("broken"):
             raise ValueError("x")
     assert log.stages["broken"]["seconds"] >= 0 and log.stages["broken"]["peak_memory_mb"] > 0
+
+
+def test_kernel_peak_sees_an_allocation_made_while_the_gil_is_held():
+    import numpy as np
+
+    from dfsfm.sfm.stages import PeakMemory
+
+    with PeakMemory(0.05, kernel_peak=True) as memory:
+        total = float(np.ones(200 * 2 ** 20 // 8).sum())  # allocated, filled, summed, freed in one call
+    if memory.used != "kernel":
+        pytest.skip("no glibc malloc_trim or /proc/self/clear_refs here")
+    assert total == 200 * 2 ** 20 // 8 and memory.added >= 150 * 2 ** 20

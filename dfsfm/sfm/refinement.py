@@ -482,13 +482,14 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
         finally:
             split[part] = split.get(part, 0.0) + time.perf_counter() - t0
 
-    # the iteration's largest memory taken by one bundle adjustment, bytes per observation: heap
-    # bytes (the solver reuses memory the refiner freed, so the resident size hardly moves)
+    # the iteration's largest memory taken by one bundle adjustment, bytes per observation: the
+    # kernel's peak after freed memory went back (the solver holds the GIL: a sampler sees nothing,
+    # and it would reuse memory the refiner freed, unseen in the resident size)
     ba_memory = [0.0]
 
     def bundle_adjust():
         observations = int(rec.compute_num_observations())
-        with timed("bundle_adjustment"), PeakMemory(0.01, heap=True) as memory:
+        with timed("bundle_adjustment"), PeakMemory(0.05, kernel_peak=True) as memory:
             colmap.bundle_adjust(rec, refine_poses=not fix_poses, refine_intrinsics=not fix_intrinsics,
                                  max_iterations=settings.ba_max_iterations,
                                  function_tolerance=settings.ba_function_tolerance, num_threads=num_threads,

@@ -46,50 +46,66 @@ def fault_point(point: str) -> None:
         os.kill(os.getpid(), signal.SIGKILL)
 
 
-class _MallInfo2(ctypes.Structure):
-    _fields_ = [(name, ctypes.c_size_t) for name in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
-                                                     "fsmblks", "uordblks", "fordblks", "keepcost")]
-
-
-def _heap_reader():
-    """glibc's `mallinfo2` as a function giving the bytes malloc has handed out and not taken back
-    (all arenas, mmapped chunks included), or None where there is no glibc 2.33+."""
+def _glibc():
     try:
-        fn = ctypes.CDLL(None).mallinfo2
-    except (AttributeError, OSError):
+        return ctypes.CDLL(None)
+    except OSError:
         return None
-    fn.restype = _MallInfo2
-
-    def heap_bytes() -> int:
-        info = fn()
-        return int(info.uordblks + info.hblkhd)
-    return heap_bytes
 
 
-_heap_bytes = _heap_reader()
+def _reset_resident_peak() -> bool:
+    """Return freed heap memory to the system (glibc's `malloc_trim`) and reset the kernel's record
+    of this process's peak resident size (`VmHWM`, through /proc/self/clear_refs); False where
+    either is unavailable. After it the peak counts what is allocated anew, also by code that holds
+    the GIL (a sampling thread sees nothing then)."""
+    libc = _glibc()
+    trim = getattr(libc, "malloc_trim", None) if libc is not None else None
+    if trim is None:
+        return False
+    trim(0)
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return _resident_peak() is not None
+    except OSError:
+        return False
+
+
+def _resident_peak() -> int | None:
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
 
 
 class PeakMemory:
-    """Peak memory while a ``with`` block runs, sampled every `interval` seconds on a thread (and
-    at both ends): `start` and `peak` in bytes, `added` = peak - start. By default the process's
-    resident memory; `heap=True` the bytes malloc has handed out (glibc's `mallinfo2`; resident
-    memory without glibc), which also counts a library's allocations that reuse memory the process
-    freed earlier and so keeps resident (`used`: which one was measured)."""
+    """Peak resident memory while a ``with`` block runs, sampled every `interval` seconds on a
+    thread (and at both ends): `start` and `peak` in bytes, `added` = peak - start.
+    `kernel_peak=True` first returns freed heap memory to the system and resets the kernel's peak
+    (Linux with glibc; `used` says whether it did): the peak then also covers allocations made while
+    a library holds the GIL, as pycolmap's bundle adjustment does, and memory the block reuses from
+    earlier frees counts as well instead of staying resident unseen."""
 
-    def __init__(self, interval: float = 0.05, heap: bool = False):
+    def __init__(self, interval: float = 0.05, kernel_peak: bool = False):
         self.interval = float(interval)
-        self._read = _heap_bytes if heap and _heap_bytes is not None else _rss_bytes
-        self.used = "heap" if self._read is not _rss_bytes else "resident"
+        self.kernel_peak = bool(kernel_peak)
+        self.used = "sampled"
         self.start = self.peak = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
     def _sample(self):
         while not self._stop.wait(self.interval):
-            self.peak = max(self.peak, self._read())
+            self.peak = max(self.peak, _rss_bytes())
 
     def __enter__(self) -> "PeakMemory":
-        self.start = self.peak = self._read()
+        if self.kernel_peak and _reset_resident_peak():
+            self.used = "kernel"
+        self.start = self.peak = _rss_bytes()
         self._stop.clear()
         self._thread = threading.Thread(target=self._sample, daemon=True)
         self._thread.start()
@@ -98,7 +114,9 @@ class PeakMemory:
     def __exit__(self, *exc) -> None:
         self._stop.set()
         self._thread.join()
-        self.peak = max(self.peak, self._read())
+        self.peak = max(self.peak, _rss_bytes())
+        if self.used == "kernel":
+            self.peak = max(self.peak, _resident_peak() or 0)
 
     @property
     def added(self) -> int:
