@@ -440,13 +440,15 @@ class MultiViewRefiner(nn.Module):
         images `slot_img (T, V)` (keys of `maps`, `FeatureMap`s of `token_features`; -1: padding),
         sampled from the maps here. Without the transformer each query patch is correlated as soon
         as it is sampled, image by image and `block` patches at a time, and of the reference only its
-        w x w candidate tokens are sampled: no (T, V, p, p, C) batch is formed, and the logits equal
-        `match`'s. With the transformer the batch is gathered and passed to `match`."""
+        w x w candidate tokens are sampled: no (T, V, p, p, C) batch is formed. The logits are
+        `match`'s cosine, with |q + e| computed directly instead of expanded (closer to float64).
+        With the transformer the batch is gathered and passed to `match`."""
         if self.transformer is not None:
             return self.match(gather_patches(maps, slot_img, locations, self.p), locations, valid, tokens=True)
         p, w, m = self.p, self.w, self.p * self.p
         T, V = slot_img.shape
-        cand, _, _ = self.candidate_cells()
+        device = locations.device
+        cand, _, _ = self.candidate_cells(device)
         pos = self.pos.detach().float()
         c = F.normalize(gather_patches(maps, slot_img[:, :1], locations[:, :1], w).reshape(T, w * w, -1)
                         + pos[cand], dim=-1)  # (T, K, C)
@@ -458,8 +460,8 @@ class MultiViewRefiner(nn.Module):
         for iid in np.unique(queries[queries >= 0]):
             t_all, q_all = np.nonzero(queries == iid)
             for b0 in range(0, len(t_all), block):
-                t = torch.as_tensor(t_all[b0:b0 + block])
-                q = torch.as_tensor(q_all[b0:b0 + block])
+                t = torch.as_tensor(t_all[b0:b0 + block], device=device)
+                q = torch.as_tensor(q_all[b0:b0 + block], device=device)
                 tok = maps[int(iid)].patches(locations[t, q + 1], p).reshape(len(t), m, -1) + pos  # (n, m, C)
                 dot = torch.einsum("nkc,nmc->nkm", c[t], tok)
                 logits[t, :, q] = dot / tok.square().sum(-1).clamp_min(1e-24).sqrt()[:, None]

@@ -46,11 +46,15 @@ def fault_point(point: str) -> None:
         os.kill(os.getpid(), signal.SIGKILL)
 
 
-def _glibc():
+def _malloc_trim():
+    """glibc's `malloc_trim`, looked up once (None without glibc)."""
     try:
-        return ctypes.CDLL(None)
+        return getattr(ctypes.CDLL(None), "malloc_trim", None)
     except OSError:
         return None
+
+
+_MALLOC_TRIM = _malloc_trim()
 
 
 def _reset_resident_peak() -> bool:
@@ -58,11 +62,9 @@ def _reset_resident_peak() -> bool:
     of this process's peak resident size (`VmHWM`, through /proc/self/clear_refs); False where
     either is unavailable. After it the peak counts what is allocated anew, also by code that holds
     the GIL (a sampling thread sees nothing then)."""
-    libc = _glibc()
-    trim = getattr(libc, "malloc_trim", None) if libc is not None else None
-    if trim is None:
+    if _MALLOC_TRIM is None:
         return False
-    trim(0)
+    _MALLOC_TRIM(0)
     try:
         with open("/proc/self/clear_refs", "w") as f:
             f.write("5")
