@@ -178,3 +178,28 @@ def test_cli_exit_codes(tmp_path):
                          "width=64", "height=48", "megadepth=false", "ply=false"], capture_output=True, text=True)
     assert ok.returncode == 0, ok.stderr
     assert len(read_scene(tmp_path / "c").views) == 2
+
+
+@pytest.mark.parametrize("texture", ["textured", "texture_poor"])
+def test_background_textures_do_not_repeat_about_the_centre(texture):
+    """A background plane's albedo at a point and at its mirror image about the plane's centre are
+    unrelated (a full orbit would otherwise see each wall's texture twice, mirrored: false matches
+    that agree with a wrong geometry); and no two background surfaces share a texture."""
+    from dfsfm.data.synthetic import Plane, build_scene
+
+    scene = build_scene(SyntheticConfig(out="unused", texture=texture, seed=1))
+    backgrounds = [p for p in scene.primitives if isinstance(p, Plane) and not p.occluder]
+    assert len(backgrounds) == 6 and len({p.texture for p in backgrounds}) == 6
+    rng = np.random.default_rng(0)
+    for plane in backgrounds:
+        a = rng.uniform(-0.95, 0.95, (4000, 2)) * [plane.hu, plane.hv]
+        pts = plane.p + a[:, :1] * plane.u + a[:, 1:] * plane.v
+        mirrored = plane.p - a[:, :1] * plane.u - a[:, 1:] * plane.v
+        d = np.broadcast_to(-plane.n, pts.shape)
+        tex = scene.textures[plane.texture]
+        footprint = np.full(len(pts), 1e-3)
+        here = tex.sample(plane.surface(pts, d)[1], footprint).mean(-1)
+        there = tex.sample(plane.surface(mirrored, d)[1], footprint).mean(-1)
+        assert abs(np.corrcoef(here, there)[0, 1]) < 0.3, plane
+        uv = plane.surface(pts, d)[1]
+        assert uv.min() >= 0 and (uv.max(0) <= [2 * plane.hu, 2 * plane.hv]).all()

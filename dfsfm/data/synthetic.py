@@ -3,10 +3,12 @@
 A scene is a ground plane, an optional room (four walls and a ceiling) and several objects
 (boxes, spheres and upright panels) with real occlusions and cast shadows, seen by cameras on an
 orbit around the objects or moving forward along a street of objects. Surfaces are matte
-(Lambertian, one directional light plus ambient), so appearance is view-independent and depth is
-exact.
+(Lambertian, one directional light plus ambient), so appearance is view-independent (unless
+``specular`` > 0) and depth is exact.
 
-Variants:
+Variants (and the hard cases: ``specular`` for shiny objects whose highlights move with the camera,
+``fov_deg`` with ``orbit_radius`` and ``object_spread`` for a long lens, ``principal_dx``/``principal_dy``
+for a decentred principal point, as in a cropped image):
 - ``texture=textured``: real-photo textures (scikit-image's bundled sample images) and procedural
   ones (fractal noise, cells, stripes), prefiltered with a mip pyramid.
 - ``texture=texture_poor``: nearly uniform matte albedo (a few percent of low-frequency variation)
@@ -55,7 +57,7 @@ PHOTO_TEXTURES = ("astronaut.png", "coffee.png", "chelsea.png", "rocket.jpg", "b
                   "gravel.png", "grass.png", "motorcycle_left.png", "hubble_deep_field.jpg",
                   "retina.jpg", "coins.png", "camera.png", "moon.png", "color.png", "ihc.png")
 MANIFEST = "scene.json"
-GENERATOR_VERSION = 3  # bump when the same configuration renders differently
+GENERATOR_VERSION = 4  # bump when the same configuration renders differently
 
 
 @dataclass
@@ -66,12 +68,17 @@ class SyntheticConfig:
     num_views: int = 20
     width: int = 640
     height: int = 480
-    fov_deg: float = 60.0  # horizontal field of view
+    fov_deg: float = 60.0  # horizontal field of view (a long lens: 2 atan(1 / (2 x 10)) = 5.7 for a focal of 10 x width)
+    principal_dx: float = 0.0  # principal point offset from the image centre, pixels (a decentred or cropped camera)
+    principal_dy: float = 0.0
     trajectory: str = "orbit"  # orbit | forward
     texture: str = "textured"  # textured | texture_poor
     texture_source: str = "mixed"  # mixed | photo | procedural (textured variant only)
     texel_density: float = 160.0  # texture pixels per metre
     num_objects: int = 6
+    object_spread: float = 0.0  # orbit: objects within +-this many metres of the centre (0: 0.35 x orbit_radius, >= 0.6)
+    specular: float = 0.0  # shiny objects: strength of a white Blinn-Phong highlight that moves with the camera (0-1)
+    shininess: float = 40.0  # its exponent (higher: smaller, sharper highlights)
     background: str = "room"  # room | sky
     shadows: bool = True
     supersample: int = 2  # rays per pixel per axis
@@ -144,11 +151,11 @@ def _procedural(rng, size: int = 512) -> np.ndarray:
     return np.clip(tex, 0, 1).astype(np.float32)
 
 
-def _poor(rng, size: int = 256) -> np.ndarray:
-    """Nearly uniform matte albedo: one colour, +-3 % low-frequency variation."""
+def _poor(rng, size: int = 256, base: int = 2) -> np.ndarray:
+    """Nearly uniform matte albedo: one colour, +-3 % low-frequency variation (`base` blobs across)."""
     color = rng.uniform(0.45, 0.9, size=3).astype(np.float32)
     color = 0.7 * color + 0.3 * color.mean()  # desaturated, like painted or plastic surfaces
-    var = 1.0 + 0.06 * (_fbm(rng, size, octaves=2, base=2) - 0.5)
+    var = 1.0 + 0.06 * (_fbm(rng, size, octaves=2, base=base) - 0.5)
     return (color * var[..., None]).astype(np.float32)
 
 
@@ -261,9 +268,11 @@ class Plane(Primitive):
         return np.where(ok, t, INF)
 
     def surface(self, p, d):
+        """Texture coordinates run from the rectangle's corner, (0, 0) to (2 hu, 2 hv): a texture
+        stretched over a background plane covers it once, never mirrored about its centre."""
         rel = p - self.p
         n = np.where(((d @ self.n) < 0)[:, None], self.n, -self.n)  # two-sided: face the ray
-        return n, np.stack([rel @ self.u, rel @ self.v], -1)
+        return n, np.stack([rel @ self.u + self.hu, rel @ self.v + self.hv], -1)
 
 
 @dataclass
@@ -291,7 +300,7 @@ class Sphere(Primitive):
         n /= np.linalg.norm(n, axis=-1, keepdims=True)
         lon = np.arctan2(n[:, 1], n[:, 0])
         lat = np.arccos(np.clip(n[:, 2], -1, 1))
-        return n, np.stack([lon * self.r, lat * self.r], -1)
+        return n, np.stack([(lon + np.pi) * self.r, lat * self.r], -1)  # from 0: not mirrored about lon = 0
 
 
 @dataclass
@@ -328,7 +337,8 @@ class Box(Primitive):
         nl[idx, axis] = sign
         a1, a2 = (axis + 1) % 3, (axis + 2) % 3
         face = axis * 2 + (sign > 0)  # offset texture coordinates per face so faces differ
-        uv = np.stack([pl[idx, a1] + 3.1 * face, pl[idx, a2] + 1.7 * face], -1)
+        # from the face's corner (not mirrored about its centre), offset per face so faces differ
+        uv = np.stack([pl[idx, a1] + self.h[a1] + 3.1 * face, pl[idx, a2] + self.h[a2] + 1.7 * face], -1)
         return nl @ self.R.T, uv
 
 
@@ -342,15 +352,18 @@ class SceneModel:
     sky: np.ndarray
     camera: Camera
     poses: list = field(default_factory=list)
+    specular: float = 0.0  # objects' Blinn-Phong highlight strength (view-dependent appearance)
+    shininess: float = 40.0
 
 
 def _textures(cfg: SyntheticConfig, rng, count: int, background_extent: float) -> list[Texture]:
     """`count` object textures, then 6 background ones (ground, 4 walls, ceiling).
 
     Object textures repeat (mirrored) every few metres, but objects are smaller than one period.
-    Background surfaces are large: each gets one unique 2048^2 texture stretched over the whole
-    surface (a photo or pattern with fractal detail on top), so nothing repeats across the scene —
-    repeated texture would make false matches that agree with a wrong geometry.
+    Background surfaces are large: each gets one unique texture stretched over the whole surface
+    (textured: a 2048^2 photo or pattern with fractal detail on top; texture-poor: 1024^2 of the
+    same faint mottling as the objects', at the objects' blob size), so nothing repeats across
+    the scene — repeated texture would make false matches that agree with a wrong geometry.
     """
     out = []
     photos = list(PHOTO_TEXTURES)
@@ -358,12 +371,16 @@ def _textures(cfg: SyntheticConfig, rng, count: int, background_extent: float) -
     for i in range(count + 6):
         background = i >= count
         if cfg.texture == "texture_poor":
-            img = _poor(rng)
+            # the objects' mottling has 2 blobs per 256 texels (1.6 m at 160 texels/m)
+            blobs = max(2, int(round(2 * background_extent * cfg.texel_density / 128))) if background else 2
+            img = _poor(rng, 1024 if background else 256, base=blobs)
         elif cfg.texture_source == "photo" or (cfg.texture_source == "mixed" and i % 2 == 0):
             img = _load_photo(photos[i % len(photos)])
         else:
             img = _procedural(rng)
-        if background and cfg.texture == "textured":
+        if background and cfg.texture != "textured":
+            out.append(Texture(img, img.shape[0] / (2 * background_extent)))
+        elif background:
             size = 2048
             img = cv2.resize(img, (size, size), interpolation=cv2.INTER_CUBIC)
             detail = _fbm(rng, size, octaves=5, base=32)
@@ -390,7 +407,7 @@ def _place_objects(cfg, rng, centres_region):
 def build_scene(cfg: SyntheticConfig) -> SceneModel:
     rng = np.random.default_rng(cfg.seed)
     if cfg.trajectory == "orbit":
-        spread = max(0.6, cfg.orbit_radius * 0.35)
+        spread = cfg.object_spread if cfg.object_spread > 0 else max(0.6, cfg.orbit_radius * 0.35)
         region = lambda g: g.uniform(-spread, spread, 2)  # noqa: E731
         extent = cfg.orbit_radius * 2.2
     else:
@@ -432,8 +449,9 @@ def build_scene(cfg: SyntheticConfig) -> SceneModel:
     ambient = 0.35 if cfg.texture == "textured" else 0.55
     fx = cfg.width / 2 / np.tan(np.radians(cfg.fov_deg) / 2)
     camera = Camera("PINHOLE", cfg.width, cfg.height,
-                    np.array([fx, fx, (cfg.width - 1) / 2, (cfg.height - 1) / 2]))
-    scene = SceneModel(prims, textures, light, ambient, np.array([0.55, 0.7, 0.9]), camera)
+                    np.array([fx, fx, (cfg.width - 1) / 2 + cfg.principal_dx, (cfg.height - 1) / 2 + cfg.principal_dy]))
+    scene = SceneModel(prims, textures, light, ambient, np.array([0.55, 0.7, 0.9]), camera,
+                       specular=float(cfg.specular), shininess=float(cfg.shininess))
     scene.poses = _trajectory(cfg, rng)
     return scene
 
@@ -520,6 +538,12 @@ def render_view(scene: SceneModel, pose: Pose, ss: int, shadows: bool, rng, nois
             lam[lit[blocked]] = 0.0
         shade = scene.ambient + (1 - scene.ambient) * lam
         color[hit] = albedo * shade[:, None].astype(np.float32)
+        if scene.specular > 0:  # objects only: a highlight at the half vector of light and view
+            shiny = np.array([scene.primitives[k].occluder for k in range(len(scene.primitives))])[prim_idx]
+            half = scene.light - dh
+            half /= np.linalg.norm(half, axis=-1, keepdims=True)
+            spec = scene.specular * np.clip((n * half).sum(-1), 0, 1) ** scene.shininess * (lam > 0) * shiny
+            color[hit] += spec[:, None].astype(np.float32)
     img = color.reshape(h, ss, w, ss, 3).mean(axis=(1, 3))
     if noise_std > 0:
         img = img + rng.normal(scale=noise_std / 255.0, size=img.shape)
@@ -715,6 +739,12 @@ def validate(cfg: SyntheticConfig) -> None:
         raise SyntheticError(f"fov_deg={cfg.fov_deg} must be in (1, 170)")
     if cfg.num_objects < 0 or cfg.texel_density <= 0 or cfg.ply_voxel <= 0 or cfg.noise_std < 0:
         raise SyntheticError("num_objects, noise_std must be >= 0 and texel_density, ply_voxel > 0")
+    if abs(cfg.principal_dx) >= cfg.width / 2 or abs(cfg.principal_dy) >= cfg.height / 2:
+        raise SyntheticError(f"principal_dx={cfg.principal_dx}, principal_dy={cfg.principal_dy} must put the "
+                             f"principal point inside the {cfg.width}x{cfg.height} image")
+    if not 0 <= cfg.specular <= 1 or cfg.shininess <= 0 or cfg.object_spread < 0:
+        raise SyntheticError(f"specular={cfg.specular} must be in [0, 1], shininess={cfg.shininess} > 0 and "
+                             f"object_spread={cfg.object_spread} >= 0")
     if cfg.out in ("???", ""):
         raise SyntheticError("out=DIR is required (the folder to write the scene into)")
 
