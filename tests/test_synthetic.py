@@ -203,3 +203,29 @@ def test_background_textures_do_not_repeat_about_the_centre(texture):
         assert abs(np.corrcoef(here, there)[0, 1]) < 0.3, plane
         uv = plane.surface(pts, d)[1]
         assert uv.min() >= 0 and (uv.max(0) <= [2 * plane.hu, 2 * plane.hv]).all()
+
+
+def test_shiny_objects_have_highlights_that_move_with_the_view(tmp_path):
+    """`specular` adds a white highlight: the same depth maps, no pixel darker, some much brighter,
+    and where the highlights sit changes with the view (view-dependent appearance)."""
+    from dfsfm.data.synthetic import build_scene, render_view
+
+    opts = dict(out="unused", seed=2, width=160, height=120, num_views=3, orbit_arc_deg=90.0, background="sky",
+                texture="texture_poor", noise_std=0.0, supersample=1)
+    matte, shiny = build_scene(SyntheticConfig(**opts)), build_scene(SyntheticConfig(**opts, specular=0.8))
+    rng = np.random.default_rng(0)
+    lifts = []
+    for pose in shiny.poses:
+        a, da = render_view(matte, pose, 1, True, rng, 0.0)
+        b, db = render_view(shiny, pose, 1, True, rng, 0.0)
+        np.testing.assert_array_equal(da, db)
+        lift = b.astype(int).sum(-1) - a.astype(int).sum(-1)
+        assert lift.min() >= 0 and lift.max() > 150  # a highlight, never darker
+        lifts.append(lift > 30)
+    assert not np.array_equal(lifts[0], lifts[-1])
+
+
+def test_hard_case_options_are_checked(tmp_path):
+    for bad in (dict(specular=1.5), dict(shininess=0), dict(principal_dx=400), dict(object_spread=-1)):
+        with pytest.raises(SyntheticError):
+            generate(SyntheticConfig(out=str(tmp_path / "x"), **SMALL, **bad), progress=False)
