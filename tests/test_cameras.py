@@ -111,3 +111,85 @@ def test_distortion_is_refined_only_when_the_matches_reach_the_outer_image():
     known = cfg(**{"camera.known_intrinsics": True})
     assert distortion_mode(known) == "known" and distortion_mode(cfg()) == "auto"
     assert distortion_choice(known, uniform, "mapping", False)["refined"] is False
+
+
+@pytest.fixture(scope="module")
+def pp_scenes(tmp_path_factory):
+    """Two small synthetic scenes, a decentred camera (a crop: 14 / -9 px off on 320x240) and a
+    centred one, rendered once for the tests below."""
+    from dfsfm.data.synthetic import SyntheticConfig, generate
+
+    root = tmp_path_factory.mktemp("pp")
+    return {(dx, dy): generate(SyntheticConfig(out=str(root / f"scene_{dx}_{dy}"), num_views=8, width=320,
+                                               height=240, seed=5, orbit_arc_deg=120, principal_dx=dx,
+                                               principal_dy=dy, ply=False), progress=False)
+            for dx, dy in [(14.0, -9.0), (0.0, 0.0)]}
+
+
+def _noisy_model(scenes, dx, dy, noise=0.3):
+    """A synthetic scene's exact sparse model as an unknown-intrinsics reconstruction: a
+    SIMPLE_RADIAL camera with the principal point at the image centre and the focal 5 % off,
+    keypoints with `noise` px of Gaussian noise, bundle adjusted with the principal point held."""
+    from dfsfm.data.colmap_model import read_model
+    from dfsfm.sfm import colmap
+
+    rec = colmap.model_to_reconstruction(read_model(next((scenes[(dx, dy)] / "megadepth").glob("*/sparse"))))
+    true = np.array(rec.cameras[1].params)  # a copy: PINHOLE fx fy cx cy (COLMAP pixels)
+    rec.cameras[1] = pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", true[0] * 1.05, 320, 240)
+    rng = np.random.default_rng(0)
+    for iid in rec.images:
+        for p in rec.images[iid].points2D:
+            p.xy = p.xy + rng.normal(scale=noise, size=2)
+    rec.update_point_3d_errors()
+    colmap.bundle_adjust(rec)
+    return rec, true[2:4]
+
+
+def test_a_decentred_principal_point_is_refined(pp_scenes):
+    """`camera.principal_point=auto` on a decentred camera (a crop: 14 / -9 px off on 320x240)
+    frees the principal point, and bundle adjustment finds it within a pixel; held, it stays at
+    the centre."""
+    from dfsfm.sfm import colmap
+    from dfsfm.sfm.cameras import PrincipalPointSettings, principal_point_choice
+
+    rec, true_pp = _noisy_model(pp_scenes, 14.0, -9.0)
+    assert principal_point_choice(rec, PrincipalPointSettings("fixed")) == {"mode": "fixed", "refined": False}
+    choice = principal_point_choice(rec, PrincipalPointSettings("auto"))
+    assert choice["refined"], choice
+    e = choice["cameras"][1]
+    assert e["significance"] > 10 and e["observations"] > 1000
+    np.testing.assert_allclose(e["shift_px"], [14.0, -9.0], atol=1.5)
+    colmap.bundle_adjust(rec, refine_principal_point=True)
+    np.testing.assert_allclose([rec.cameras[1].principal_point_x, rec.cameras[1].principal_point_y], true_pp, atol=1.0)
+
+
+def test_a_centred_principal_point_is_held(pp_scenes):
+    """On a centred camera the free solution stays within a pixel of the centre, below
+    `principal_point_min_shift`: held, and the choice says why."""
+    from dfsfm.sfm.cameras import PrincipalPointSettings, principal_point_choice
+
+    rec, _ = _noisy_model(pp_scenes, 0.0, 0.0)
+    choice = principal_point_choice(rec, PrincipalPointSettings("auto"))
+    assert not choice["refined"] and "shift" in choice["why"], choice
+    assert np.hypot(*choice["cameras"][1]["shift_px"]) < 1.0
+    assert principal_point_choice(rec, PrincipalPointSettings("refine"))["refined"]
+
+
+def test_principal_point_is_held_when_the_tracks_do_not_determine_it(pp_scenes):
+    """Keypoints 10 px off: the shift is within the noise (too few standard deviations), so `auto`
+    holds it and says why; a shift beyond `principal_point_max_shift` is held as well."""
+    from dfsfm.sfm.cameras import PrincipalPointSettings, principal_point_choice
+
+    rec, _ = _noisy_model(pp_scenes, 14.0, -9.0, noise=10.0)
+    choice = principal_point_choice(rec, PrincipalPointSettings("auto", min_shift=0.0))
+    assert not choice["refined"] and "standard deviations" in choice["why"], choice
+    rec, _ = _noisy_model(pp_scenes, 14.0, -9.0)
+    choice = principal_point_choice(rec, PrincipalPointSettings("auto", max_shift=0.02))
+    assert not choice["refined"] and "shift" in choice["why"] and ">" in choice["why"], choice
+
+
+def test_principal_point_options_are_checked():
+    for key, value in [("principal_point", "free"), ("principal_point_min_significance", -1),
+                       ("principal_point_max_shift", 0.7), ("principal_point_min_shift", "big")]:
+        with pytest.raises(SfMError, match=f"camera.{key}="):
+            validate_config(cfg(**{f"camera.{key}": value}))

@@ -1,7 +1,10 @@
 """The cameras of a run: how they are built (shared or per image, focal priors from EXIF), whether
-bundle adjustment refines their radial distortion, and warnings about implausible focal lengths."""
+bundle adjustment refines their radial distortion and principal points, and warnings about
+implausible focal lengths."""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 from omegaconf import DictConfig
@@ -118,4 +121,99 @@ def focal_warnings(rec, plausible_ratio) -> list[str]:
             out.append(f"camera {cid} ({cam.width}x{cam.height}): refined focal {float(cam.focal.max()):.1f} px "
                        f"is {ratio:.2f} x the longest image side, outside camera.plausible_focal_ratio="
                        f"[{lo}, {hi}]; the model is likely wrong")
+    return out
+
+
+PRINCIPAL_POINT_MODES = ("auto", "refine", "fixed")
+
+
+@dataclass
+class PrincipalPointSettings:
+    """`camera.principal_point*`, checked."""
+
+    mode: str  # one of PRINCIPAL_POINT_MODES
+    min_shift: float = 0.015
+    min_shift_px: float = 4.0
+    min_significance: float = 3.0
+    max_shift: float = 0.1
+
+    @classmethod
+    def from_config(cls, camera) -> "PrincipalPointSettings":
+        from .options import require
+
+        values = {"principal_point": camera.get("principal_point", "fixed"),
+                  "principal_point_min_shift": camera.get("principal_point_min_shift", 0.015),
+                  "principal_point_min_shift_px": camera.get("principal_point_min_shift_px", 4.0),
+                  "principal_point_min_significance": camera.get("principal_point_min_significance", 3.0),
+                  "principal_point_max_shift": camera.get("principal_point_max_shift", 0.1)}
+        require(values["principal_point"], "camera.principal_point", lambda v: v in PRINCIPAL_POINT_MODES,
+                f"one of {', '.join(PRINCIPAL_POINT_MODES)}", number=False)
+        for key in ("principal_point_min_shift", "principal_point_max_shift"):
+            require(values[key], f"camera.{key}", lambda v: 0 <= v < 0.5,
+                    "a fraction of the longest image side in [0, 0.5)")
+        require(values["principal_point_min_significance"], "camera.principal_point_min_significance",
+                lambda v: v >= 0, "a number of standard deviations >= 0")
+        require(values["principal_point_min_shift_px"], "camera.principal_point_min_shift_px", lambda v: v >= 0,
+                "a number of pixels >= 0")
+        return cls(str(values["principal_point"]), float(values["principal_point_min_shift"]),
+                   float(values["principal_point_min_shift_px"]), float(values["principal_point_min_significance"]),
+                   float(values["principal_point_max_shift"]))
+
+
+def principal_point_choice(rec, settings: PrincipalPointSettings, refine_distortion: bool = True,
+                           max_iterations: int = 100, function_tolerance: float = 1e-6, num_threads: int = -1) -> dict:
+    """Whether a refinement iteration's bundle adjustments refine the principal points.
+
+    Cameras start with the principal point at the image centre; cropped or decentred images have
+    it elsewhere (temple_sparse: 17 / 7 px off on 640x480), and once the tracks are sub-pixel a
+    held principal point costs pose accuracy (temple's refined AUC@1/3/5 14.0 / 63.8 / 77.9 held,
+    44.6 / 80.9 / 88.2 refined). Freed where it is near the centre, it costs as much: the embedded
+    textured scene (centred) went from AUC@1 86.4 to 72.1, its principal point pulled 2.8 px
+    (0.4 % of the side, 4 standard deviations: a systematic error the covariance does not see).
+
+    (On the same scene at 320x240 the pull was 3.4 px after the first refinement iteration and
+    1.5 px after the second: the tracks are best in the last iteration. On lund_door, whose
+    pseudo-ground-truth cameras are centred, it was 18.3 px on 1936 (0.94 % of the side, 28
+    standard deviations) and freeing it took AUC@1 from 95.5 to 85.4; temple's moves 13.5 px on
+    640, 2.1 %, and freeing it took AUC@1 from 14.0 to 42.2.)
+
+    So `auto`, in the last refinement iteration, solves the bundle adjustment once with the
+    principal points free (`colmap.principal_point_evidence`) and refines them when every
+    camera's moves clearly off the centre: by at least `min_shift` x the longest image side and
+    `min_shift_px`, by at least `min_significance` standard deviations on one axis, and by at most
+    `max_shift` x the side (beyond, a camera running away, not a decentred one). `refine` always
+    refines, `fixed` never (COLMAP's behaviour).
+    """
+    from .colmap import principal_point_evidence
+
+    out: dict = {"mode": settings.mode}
+    if settings.mode != "auto":
+        out["refined"] = settings.mode == "refine"
+        return out
+    evidence = principal_point_evidence(rec, max_iterations, num_threads, refine_distortion, function_tolerance)
+    cameras = evidence.get("cameras", {})
+    held = []
+    for cid, e in cameras.items():
+        cam = rec.cameras[cid]
+        side = max(cam.width, cam.height)
+        shift = float(np.hypot(*e["shift_px"]))
+        significance = max(abs(d) / max(sd, 1e-9) for d, sd in zip(e["shift_px"], e["sigma_px"]))
+        e["significance"] = significance
+        if shift < max(settings.min_shift * side, settings.min_shift_px):
+            held.append(f"camera {cid}: shift {shift:.1f} px < max({settings.min_shift:g} x {side}, "
+                        f"{settings.min_shift_px:g}) px")
+        elif significance < settings.min_significance:
+            held.append(f"camera {cid}: shift {shift:.1f} px is {significance:.1f} < {settings.min_significance:g} "
+                        "standard deviations")
+        elif shift > settings.max_shift * side:
+            held.append(f"camera {cid}: shift {shift:.1f} px > {settings.max_shift:g} x {side}")
+    out["refined"] = bool(cameras) and not held
+    out["cameras"] = {int(c): {"shift_px": [round(v, 3) for v in e["shift_px"]],
+                               "sigma_px": [round(v, 3) for v in e["sigma_px"]],
+                               "significance": round(e["significance"], 2), "observations": e["observations"]}
+                      for c, e in cameras.items()}
+    if not cameras:
+        out["why"] = "the covariance of the free principal points could not be estimated"
+    elif held:
+        out["why"] = "; ".join(held[:3])
     return out

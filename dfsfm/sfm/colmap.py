@@ -538,19 +538,9 @@ def zero_distortion(rec: pycolmap.Reconstruction) -> None:
     rec.update_point_3d_errors()
 
 
-def bundle_adjust(rec: pycolmap.Reconstruction, refine_poses: bool = True, refine_intrinsics: bool = True,
-                  loss_scale: float = 1.0, max_iterations: int = 100, num_threads: int = -1,
-                  refine_distortion: bool = True, function_tolerance: float = 1e-6) -> int:
-    """Bundle adjustment of all registered images and points with a Cauchy loss; the radial
-    distortion is refined with the focal length unless `refine_distortion=False`.
-
-    Gauge (paper supplementary, after COLMAP): the pose of one of the two farthest-apart views is
-    held fixed; COLMAP's two-camera gauge then fixes one translation component of a second view.
-    `refine_poses=False` holds every pose fixed (known-pose triangulation refinement).
-    `function_tolerance`: Ceres stops when an iteration lowers the cost by less than this fraction
-    (Ceres' default; COLMAP's 0 runs all `max_iterations` on refined keypoints, whose last
-    iterations change the cost by parts per million). Returns the number of solver steps taken.
-    """
+def _bundle_adjuster(rec: pycolmap.Reconstruction, refine_poses: bool, refine_intrinsics: bool, loss_scale: float,
+                     max_iterations: int, num_threads: int, refine_distortion: bool, function_tolerance: float,
+                     refine_principal_point: bool):
     o = pycolmap.BundleAdjustmentOptions()
     o.print_summary = False
     o.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
@@ -560,7 +550,7 @@ def bundle_adjust(rec: pycolmap.Reconstruction, refine_poses: bool = True, refin
     o.ceres.solver_options.num_threads = int(num_threads)
     o.refine_focal_length = bool(refine_intrinsics)
     o.refine_extra_params = bool(refine_intrinsics and refine_distortion)
-    o.refine_principal_point = False
+    o.refine_principal_point = bool(refine_intrinsics and refine_principal_point)
     o.refine_rig_from_world = bool(refine_poses)
     config = pycolmap.BundleAdjustmentConfig()
     for iid in rec.reg_image_ids():
@@ -569,10 +559,100 @@ def bundle_adjust(rec: pycolmap.Reconstruction, refine_poses: bool = True, refin
         fixed, _ = farthest_views(rec)
         config.set_constant_rig_from_world_pose(rec.images[fixed].frame_id)
         config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-    summary = pycolmap.create_default_bundle_adjuster(o, config, rec).solve()
+    return pycolmap.create_default_ceres_bundle_adjuster(o, config, rec)
+
+
+def bundle_adjust(rec: pycolmap.Reconstruction, refine_poses: bool = True, refine_intrinsics: bool = True,
+                  loss_scale: float = 1.0, max_iterations: int = 100, num_threads: int = -1,
+                  refine_distortion: bool = True, function_tolerance: float = 1e-6,
+                  refine_principal_point: bool = False) -> int:
+    """Bundle adjustment of all registered images and points with a Cauchy loss; the radial
+    distortion is refined with the focal length unless `refine_distortion=False`, the principal
+    point only with `refine_principal_point=True` (see `principal_point_evidence`).
+
+    Gauge (paper supplementary, after COLMAP): the pose of one of the two farthest-apart views is
+    held fixed; COLMAP's two-camera gauge then fixes one translation component of a second view.
+    `refine_poses=False` holds every pose fixed (known-pose triangulation refinement).
+    `function_tolerance`: Ceres stops when an iteration lowers the cost by less than this fraction
+    (Ceres' default; COLMAP's 0 runs all `max_iterations` on refined keypoints, whose last
+    iterations change the cost by parts per million). Returns the number of solver steps taken.
+    """
+    summary = _bundle_adjuster(rec, refine_poses, refine_intrinsics, loss_scale, max_iterations, num_threads,
+                               refine_distortion, function_tolerance, refine_principal_point).solve()
     rec.update_point_3d_errors()
     steps = getattr(summary, "ceres_summary", None)  # absent when there was nothing to adjust
     return 0 if steps is None else max(0, int(steps.num_successful_steps + steps.num_unsuccessful_steps))
+
+
+def camera_covariances(rec: pycolmap.Reconstruction, refine_principal_point: bool = False,
+                       refine_distortion: bool = True, max_iterations: int = 100, num_threads: int = -1,
+                       function_tolerance: float = 1e-6) -> tuple[pycolmap.Reconstruction, dict[int, dict]]:
+    """A bundle adjustment of a copy of `rec` (poses, points, focal lengths; the principal points
+    and k as the flags say) and the covariance of each camera's free parameters at its solution:
+    the inverse of the linearised problem's information, scaled by the variance of the solution's
+    reprojection errors per axis (px^2, from their median), so that standard deviations are in
+    pixels of the data's own noise.
+
+    Returns the adjusted copy and, per camera id with registered images, `params` (the solution,
+    COLMAP's order), `free` (indices of the parameters the covariance rows stand for), `cov`
+    and `observations`; no cameras when the covariance cannot be estimated (a rank-deficient
+    problem)."""
+    trial = pycolmap.Reconstruction(rec)
+    adjuster = _bundle_adjuster(trial, True, True, 1.0, max_iterations, num_threads, refine_distortion,
+                                function_tolerance, refine_principal_point)
+    adjuster.solve()
+    trial.update_point_3d_errors()
+    options = pycolmap.BACovarianceOptions()
+    options.params = pycolmap.BACovarianceOptionsParams.ALL
+    cov = pycolmap.estimate_ba_covariance(options, trial, adjuster)
+    if cov is None:
+        return trial, {}
+    # the residuals' variance per image axis, robustly: a 2D Gaussian error of sigma per axis has a
+    # Rayleigh-distributed length with median sigma sqrt(2 ln 2) (points' mean errors, by track length)
+    errors = np.array([p.error for p in trial.points3D.values() for _ in p.track.elements])
+    noise = float(np.median(errors)) ** 2 / (2 * np.log(2)) if len(errors) else 1.0
+    counts: dict[int, int] = {}
+    for iid in trial.reg_image_ids():
+        im = trial.images[iid]
+        counts[im.camera_id] = counts.get(im.camera_id, 0) + int(im.num_points3D)
+    out = {}
+    for cid, cam in trial.cameras.items():
+        if cid not in counts:
+            continue
+        c = cov.get_other_params_cov(cam.params)
+        if c is None:
+            return trial, {}
+        held = set() if refine_distortion else set(cam.extra_params_idxs())
+        if not refine_principal_point:
+            held |= set(cam.principal_point_idxs())
+        out[int(cid)] = {"params": np.array(cam.params), "free": [k for k in range(len(cam.params)) if k not in held],
+                         "cov": np.asarray(c) * noise, "observations": counts[cid]}
+    return trial, out
+
+
+def parameter_sigma(entry: dict, indices) -> np.ndarray:
+    """Standard deviations (px) of the parameters `indices` of a `camera_covariances` entry."""
+    rows = [entry["free"].index(k) for k in indices]
+    return np.sqrt(np.maximum(np.diag(entry["cov"])[rows], 0))
+
+
+def principal_point_evidence(rec: pycolmap.Reconstruction, max_iterations: int = 100, num_threads: int = -1,
+                             refine_distortion: bool = True, function_tolerance: float = 1e-6) -> dict:
+    """What the tracks say about each camera's principal point: `camera_covariances` with the
+    principal points free. Returns `cameras`: per camera id `principal_point` (the free solution,
+    COLMAP pixels), `shift_px` (from the current one), `sigma_px` (per axis) and `observations`;
+    and `rec`, the adjusted copy. No `cameras` when the covariance cannot be estimated."""
+    trial, covs = camera_covariances(rec, True, refine_distortion, max_iterations, num_threads, function_tolerance)
+    if not covs:
+        return {}
+    per_camera = {}
+    for cid, e in covs.items():
+        pp_idx = list(trial.cameras[cid].principal_point_idxs())
+        new_pp = e["params"][pp_idx]
+        old_pp = np.asarray(rec.cameras[cid].params)[pp_idx]
+        per_camera[cid] = {"principal_point": new_pp.tolist(), "shift_px": (new_pp - old_pp).tolist(),
+                           "sigma_px": parameter_sigma(e, pp_idx).tolist(), "observations": e["observations"]}
+    return {"cameras": per_camera, "rec": trial}
 
 
 class TopologyAdjuster:

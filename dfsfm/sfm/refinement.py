@@ -454,12 +454,19 @@ def set_search(net, search, option: str) -> None:
 def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_dir, stages,
                    fix_poses: bool = False, fix_intrinsics: bool = False, seed: int = 0,
                    num_threads: int = -1, progress: bool = True, turns: dict[str, int] | None = None,
-                   refine_distortion: bool = True, feature_memo: "FeatureMemo | None" = None) -> list[dict]:
+                   refine_distortion: bool = True, feature_memo: "FeatureMemo | None" = None,
+                   principal_point: "PrincipalPointSettings | None" = None,
+                   uncertainty: list | None = None) -> list[dict]:
     """Refine reconstruction `rec` in place; writes `out_dir/refined_iter<k>/` after each iteration
     and returns per-iteration statistics. `db_path` (or None) gives TA its correspondence graph;
     `turns` the quarter turns that make images upright (see `refine_observations`);
     `refine_distortion=False` sets the cameras' radial distortion to 0 and holds it there
-    (`cameras.distortion_choice`). An iteration after the first that leaves no 3D point ends the
+    (`cameras.distortion_choice`); `principal_point` says whether each iteration's bundle
+    adjustments refine the principal points (`cameras.principal_point_choice`, in the last
+    iteration; `refine` in every one; default: held);
+    each iteration's refined observations and their uncertainty are appended to `uncertainty`
+    (`dfsfm.sfm.uncertainty.iteration_record`) when it is a list.
+    An iteration after the first that leaves no 3D point ends the
     loop: the last entry's `stopped` says so, `rec` then holds no 3D point and `refined_iter<k>/` of that
     entry is the result; the first iteration leaving none raises `RefinementError`."""
     from . import colmap
@@ -486,6 +493,7 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
     # kernel's peak after freed memory went back (the solver holds the GIL: a sampler sees nothing,
     # and it would reuse memory the refiner freed, unseen in the resident size)
     ba_memory = [0.0]
+    free_pp = [False]  # this iteration's bundle adjustments refine the principal points
 
     def bundle_adjust():
         observations = int(rec.compute_num_observations())
@@ -493,7 +501,7 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
             colmap.bundle_adjust(rec, refine_poses=not fix_poses, refine_intrinsics=not fix_intrinsics,
                                  max_iterations=settings.ba_max_iterations,
                                  function_tolerance=settings.ba_function_tolerance, num_threads=num_threads,
-                                 refine_distortion=refine_distortion)
+                                 refine_distortion=refine_distortion, refine_principal_point=free_pp[0])
         if observations:
             ba_memory[0] = max(ba_memory[0], memory.added / observations)
 
@@ -511,7 +519,7 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
                                          np.random.default_rng([seed, it]))
                 segments = build_segments(starts, refs, settings.max_views)
                 with timed("refiner"):
-                    xy, _ = refine_observations(net, load_image, names, obs.image_id, inp, segments,
+                    xy, variance = refine_observations(net, load_image, names, obs.image_id, inp, segments,
                                                 settings.device, settings.max_edge, settings.chunk_observations,
                                                 settings.batch_tracks, progress, turns, feature_memo=memo,
                                                 timings=split)
@@ -523,6 +531,13 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
                                 "raise refine.feature_memory_mb or lower refine.max_edge", memo.max_bytes >> 20,
                                 memo.dropped)
                 colmap.set_keypoints(rec, obs.image_id, obs.point2D_idx, xy)
+                if uncertainty is not None:
+                    from .uncertainty import iteration_record
+
+                    reference = np.zeros(len(obs), bool)
+                    reference[segments.obs[:, 0]] = True
+                    uncertainty.append(iteration_record(obs.image_id, obs.point2D_idx, obs.point_id, xy, variance,
+                                                        reference))
                 shift = np.linalg.norm(xy - obs.xy, axis=1)
                 counts, edges = np.histogram(shift, bins=SHIFT_BINS_PX)
                 stat.update({"tracks": int(len(starts) - 1), "segments": int(len(segments.obs)),
@@ -532,6 +547,17 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
                              "shift_histogram": {"edges": edges.round(3).tolist(), "counts": counts.tolist(),
                                                  "beyond": int((shift > edges[-1]).sum())}})
             stat["before_ba"] = colmap.reconstruction_stats(rec)
+            if principal_point is not None and not fix_intrinsics and (
+                    it == settings.iterations - 1 or principal_point.mode == "refine"):
+                from .cameras import principal_point_choice
+
+                with timed("principal_point"):
+                    choice = principal_point_choice(rec, principal_point, refine_distortion=refine_distortion,
+                                                    max_iterations=settings.ba_max_iterations,
+                                                    function_tolerance=settings.ba_function_tolerance,
+                                                    num_threads=num_threads)
+                free_pp[0] = choice["refined"]
+                stat["principal_point"] = choice
             added = removed = 0
             with colmap.TopologyAdjuster(rec, db_path if settings.topology else None) as ta:
                 for _ in range(settings.ba_ta_rounds):
