@@ -46,6 +46,13 @@ camera:
   distortion_min_outer: 0.2  # auto, refinement: k refined when at least this fraction of the coarse model's observations
                              # lie beyond 0.6 x the half-diagonal from the centre (a uniform spread puts 41 % there)
   distortion_min_outer_mapping: 0.1  # auto, mapping (quantized keypoints only): the same on the verified matches
+  principal_point: auto  # refinement's bundle adjustments: auto | refine | fixed (held at the image centre, COLMAP's).
+                         # auto refines it where the tracks move it clearly off the centre (cropped or decentred
+                         # images), solving once with it free in the last refinement iteration:
+  principal_point_min_shift: 0.015   # auto (last refinement iteration): by at least this x the longest image side ...
+  principal_point_min_shift_px: 4.0  # ... and this many pixels ...
+  principal_point_min_significance: 3.0  # ... and this many standard deviations (bundle adjustment covariance) ...
+  principal_point_max_shift: 0.1     # ... and at most this x the side (beyond: a camera running away)
 
 verification:
   ransac_max_error: auto  # px, or auto: half of quantization.r (4 px for r = 8; 4 px when r = 0)
@@ -66,6 +73,14 @@ mapping:
   min_model_size: 3
   attempts: 3           # incremental: a model that leaves images out is rebuilt with the next seeds; the best is kept
   init_min_tri_angle: 4.0  # degrees; COLMAP's 16 finds no initial pair in small-baseline captures (5 views within 5 deg)
+
+checks:                 # the final model against its evidence (sfm/evidence.py): a failed check is a warning
+  min_explained_pairs: 0.7  # the verified pairs of registered images the model explains, at least this share ...
+  pair_min_explained: 0.5   # ... a pair is explained when this share of its inlier matches ...
+  pair_max_error_px: 8.0    # ... lie within this Sampson distance of the model's epipolar geometry
+  min_observations_per_image: 100  # fewer observations per registered image is too little evidence
+  focal_max_rel_sigma: 0.05 # a focal length whose standard deviation (final bundle adjustment) exceeds this fraction
+                            # is not determined by the tracks (a long lens, little depth): poses may be wrong too
 
 refine:                 # iterative refinement: multi-view track refinement + bundle/topology adjustment
   iterations: 2         # 0: the coarse model only

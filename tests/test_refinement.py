@@ -209,6 +209,29 @@ def test_refinement_lowers_reprojection_and_pose_error(scene, coarse, tmp_path):
     # the orientation estimate runs on the model's co-visible pairs (an upright scene: no turn)
     assert summary["orientation"] == {"mode": "auto", "turned_deg": {}}
     assert summary["stages"]["orientation"]["seconds"] > 0
+    # the principal point (a centred camera) is held, with the free solution's numbers on record
+    assert "principal_point" not in its[0]  # decided in the last iteration, on the best tracks
+    pp = its[1]["principal_point"]
+    assert pp["mode"] == "auto" and not pp["refined"] and "shift" in pp["why"] and pp["cameras"]
+    # the refiner's uncertainty of every refined observation, read back
+    from dfsfm.sfm.uncertainty import read_uncertainty
+
+    assert summary["uncertainty"] == "uncertainty.h5"
+    u = read_uncertainty(tmp_path / "refined" / "uncertainty.h5")
+    assert sorted(u) == [0, 1]
+    final = colmap.read_reconstruction(tmp_path / "refined" / "refined")
+    for k, h in enumerate(its):
+        e = u[k]
+        assert len(e["image_id"]) == h["refined_observations"] == len(e["sigma_px"])
+        assert np.isnan(e["sigma_px"][e["reference"]]).all() and (e["sigma_px"][~e["reference"]] >= 0).all()
+        assert 0 < e["reference"].sum() == h["tracks"] < len(e["reference"])
+        assert h["uncertainty"]["queries"] == int((~e["reference"]).sum()) and h["uncertainty"]["median_sigma_px"] > 0
+    # the last iteration's locations are the final model's keypoints where it kept them
+    e = u[1]
+    for i in np.flatnonzero(e["in_final"])[::50]:  # bundle and topology adjustment move no keypoint
+        p = final.images[int(e["image_id"][i])].points2D[int(e["point2D_idx"][i])]
+        assert p.has_point3D() and np.linalg.norm(np.asarray(p.xy) - e["xy"][i]) < 1e-3
+    assert 0.5 < e["in_final"].mean() <= 1
 
 
 def test_covisible_pairs_of_a_model(coarse):

@@ -253,3 +253,32 @@ def test_sift_baseline_in_the_same_pipeline(textured_scene, tmp_path):
     assert summary["matcher"] == "sift"
     assert summary["coarse"]["registered_images"] == 8
     assert summary["ground_truth"]["max_rotation_error_deg"] < 2.0
+
+
+def test_a_wrong_model_disagrees_with_the_verified_pairs(coarse_run, capsys):
+    """The coarse model explains its verified pairs (and the run says so, with no warning);
+    the same model with three of its eight cameras pitched by 10 degrees (wrong poses, as a model
+    built on a symmetric object's wrong pairs would have) explains few of them and is flagged."""
+    import pycolmap
+
+    from dfsfm.sfm.evidence import CheckSettings, model_evidence, verified_pair_agreement
+
+    summary, out = coarse_run
+    assert summary["evidence"]["verified_pairs"]["explained_share"] >= 0.9
+    assert summary["warnings"] == [] and summary["evidence"]["focal"]["1"]["rel_sigma"] < 0.01
+    print_summary(summary)
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("checks"))
+    assert "verified pairs explained" in line and line.endswith("ok")
+    rec = colmap.read_reconstruction(out / "coarse")
+    right = verified_pair_agreement(rec, out / "database.db")
+    assert right["pairs"] == summary["evidence"]["verified_pairs"]["pairs"] > 8
+    turn = pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([np.sin(np.radians(5)), 0.0, 0.0, np.cos(np.radians(5))])),
+                            np.zeros(3))
+    for iid in sorted(rec.reg_image_ids())[::3]:
+        frame = rec.frames[rec.images[iid].frame_id]
+        frame.rig_from_world = turn * frame.rig_from_world
+    wrong = verified_pair_agreement(rec, out / "database.db")
+    assert wrong["explained_share"] < 0.5 <= right["explained_share"], (wrong, right)
+    evidence, warnings = model_evidence(rec, out / "database.db", CheckSettings(), intrinsics_known=True)
+    assert len(warnings) == 1 and "explains only" in warnings[0] and "checks.min_explained_pairs" in warnings[0]
+    assert evidence["verified_pairs"]["least_explained"][0]["explained"] < 0.5

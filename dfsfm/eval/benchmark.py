@@ -177,6 +177,7 @@ def unit_metrics(unit: EvalUnit, result: RunResult, auc_thresholds, gt_cache: di
         "pair_errors_deg": [_finite_or_none(e) for e in err["max"]],
         "points": len(model.points3D) if model is not None else 0,
         "focal_error_pct": focal_error_pct(model, unit.intrinsics) if model is not None else None,
+        "warnings": list((result.summary or {}).get("warnings", [])),  # the run's own flags (sfm/evidence.py)
     }
     # the metric per refinement iteration (0: the coarse model)
     iters = []

@@ -155,7 +155,8 @@ def per_unit_table(results: dict) -> list[list[str]]:
         table.append([r["id"], r["method"], f"{r['registered']}/{r['images']}"]
                      + [f"{r['auc'][t]:.1f}" for t in aucs]
                      + [_pct(r.get("focal_error_pct")), str(r["points"]), f"{r['seconds_total']:.1f}",
-                        r["status"] + (" (cached)" if r["cached"] else "")])
+                        r["status"] + (f", {len(r['warnings'])} warning(s)" if r.get("warnings") else "")
+                        + (" (cached)" if r["cached"] else "")])
     return table
 
 

@@ -12,6 +12,7 @@ coarse_models/<k>/     every model COLMAP returned (when there is more than one)
 coarse.ply             its points
 refined_iter<k>/       the model after refinement iteration k
 refined/, refined.ply  the final refined model and its points
+uncertainty.h5         the refiner's uncertainty of every refined observation, per iteration (sfm/uncertainty.py)
 summary.json           counts, errors, time and peak memory per stage and per refinement iteration
 report.html            the run in one page: 3D model per iteration, images, stages, example tracks
 config.yaml, sfm.log   the run's configuration and log
@@ -39,8 +40,8 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from ..data.files import FolderLock, FolderLockedError, atomic_write_text, file_sha1
-from .cameras import (CAMERA_MODES, DISTORTION_MODES, build_cameras, distortion_choice, distortion_mode,
-                      focal_warnings)
+from .cameras import (CAMERA_MODES, DISTORTION_MODES, PrincipalPointSettings, build_cameras, distortion_choice,
+                      distortion_mode, focal_warnings)
 from .inputs import ImageSet, resolve_inputs
 from .options import SfMError, error_line, require
 from .stages import StageLog, fault_point, thread_count
@@ -54,6 +55,7 @@ MAPPERS = ("incremental", "global", "known_poses")
 
 def validate_config(cfg: DictConfig) -> None:
     """Every option a run reads, checked before anything runs: `SfMError` naming the first bad one."""
+    from .evidence import CheckSettings
     from .orientation import OrientationSettings
     from .refinement import RefineSettings
 
@@ -65,6 +67,8 @@ def validate_config(cfg: DictConfig) -> None:
             number(f"quantization.{key}", lambda v: v >= 0, "a number >= 0 (0 disables quantization)")
         RefineSettings.from_config(cfg.refine)
         OrientationSettings.from_config(cfg.orientation)
+        PrincipalPointSettings.from_config(cfg.camera)
+        CheckSettings.from_config(cfg.get("checks"))
         require(cfg.camera.mode, "camera.mode", lambda v: v in CAMERA_MODES, f"one of {', '.join(CAMERA_MODES)}",
                 number=False)
         number("mapping.attempts", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1")
@@ -428,7 +432,7 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
 
 
 RESULTS = ("summary.json", "report.html", "config.yaml", "sfm.log", "database.db", "coarse", "coarse_models", "coarse.ply",
-           "refined", "refined.ply")
+           "refined", "refined.ply", "uncertainty.h5")
 
 
 def set_aside_previous(out: Path, keep=()) -> Path | None:
@@ -498,6 +502,7 @@ def _run_sfm(cfg: DictConfig, out: Path, known_poses: bool, progress: bool) -> d
     distortion["refinement"] = distortion_choice(cfg, colmap.model_observations(coarse))
     final = coarse
     memo = FeatureMemo(settings.feature_memory_mb << 20, settings.precision)  # the refiner's features, once per run
+    uncertainty: list[dict] = []  # the refiner's per-observation uncertainty, per iteration
     if settings.iterations:
         rec = colmap.read_reconstruction(out / "coarse")
         try:
@@ -505,7 +510,9 @@ def _run_sfm(cfg: DictConfig, out: Path, known_poses: bool, progress: bool) -> d
                                      fix_poses=known_poses, fix_intrinsics=bool(cfg.camera.known_intrinsics),
                                      refine_distortion=distortion["refinement"]["refined"],
                                      seed=int(cfg.seed), num_threads=int(cfg.num_threads), progress=progress,
-                                     turns=turns, feature_memo=memo)
+                                     turns=turns, feature_memo=memo,
+                                     principal_point=PrincipalPointSettings.from_config(cfg.camera),
+                                     uncertainty=uncertainty)
             if history[-1].get("stopped"):  # a later iteration emptied the model: keep the last that did not
                 rec = colmap.read_reconstruction(out / f"refined_iter{history[-1]['iteration']}")
                 summary["refinement_stopped"] = history[-1]["stopped"]
@@ -528,10 +535,27 @@ def _run_sfm(cfg: DictConfig, out: Path, known_poses: bool, progress: bool) -> d
         summary["refinement"] = history
         summary["refined"] = colmap.reconstruction_stats(rec)
         final = rec
+        if uncertainty:
+            from .uncertainty import summarize, write_uncertainty
+
+            write_uncertainty(out / "uncertainty.h5", uncertainty[:len(history)], rec, settings.refiner, "refined")
+            for h, u in zip(history, summarize(uncertainty)):
+                h["uncertainty"] = u
+            summary["uncertainty"] = "uncertainty.h5"
     registered = {final.images[i].name for i in final.reg_image_ids()}
     summary["final_model"] = "refined" if settings.iterations else "coarse"
     summary["unregistered"] = [n for n in images.names if n not in registered]
     summary["warnings"] = focal_warnings(final, cfg.camera.plausible_focal_ratio)
+    with stages.stage("checks"):  # the final model against its evidence, its cameras as its last stage had them
+        from .evidence import CheckSettings, model_evidence
+
+        last = summary["refinement"][-1] if settings.iterations else {}
+        free_k = distortion.get("refinement" if settings.iterations else "mapping", {}).get("refined", True)
+        summary["evidence"], found = model_evidence(
+            final, db_path, CheckSettings.from_config(cfg.get("checks")), bool(cfg.camera.known_intrinsics),
+            refine_principal_point=bool(last.get("principal_point", {}).get("refined", False)),
+            refine_distortion=bool(free_k), num_threads=int(cfg.num_threads))
+    summary["warnings"] += found
     for w in summary["warnings"]:
         log.warning("%s", w)
     # the final model's comparison was made already: the last iteration's, or the coarse one

@@ -68,6 +68,28 @@ def _distortion(d: dict | None, refined: bool) -> str:
     return f"; radial distortion ({d['mode']}): {', '.join(parts)}" if parts else ""
 
 
+def _principal_point(choice: dict) -> str:
+    """` refined (auto): camera 1 moved -16.4/6.1 px, sigma 0.3/0.6 px` (`cameras.principal_point_choice`)."""
+    state = "refined" if choice["refined"] else "held"
+    cams = "; ".join(f"camera {c} {'moved' if choice['refined'] else 'would move'} "
+                     f"{e['shift_px'][0]:.1f}/{e['shift_px'][1]:.1f} px, sigma {e['sigma_px'][0]:.2f}/"
+                     f"{e['sigma_px'][1]:.2f} px" for c, e in list(choice.get("cameras", {}).items())[:3])
+    return f" {state} in the last iteration ({choice['mode']})" + (f": {cams}" if cams else "") + (
+        f" [{choice['why']}]" if choice.get("why") else "")
+
+
+def _checks(ev: dict, warnings: int) -> str:
+    """`verified pairs explained 16/16  focal sigma 0.20 %  ok` (`dfsfm.sfm.evidence`)."""
+    parts = []
+    vp = ev.get("verified_pairs")
+    if vp and vp["pairs"]:
+        parts.append(f"verified pairs explained {vp['explained_pairs']}/{vp['pairs']}")
+    sig = [f["rel_sigma"] for f in ev.get("focal", {}).values() if f["rel_sigma"] is not None]
+    if sig:
+        parts.append(f"focal sigma {100 * max(sig):.2f} %")
+    return "  ".join(parts) + ("  ok" if not warnings else f"  {warnings} warning(s), see above and summary.json")
+
+
 def print_summary(summary: dict, cfg=None) -> None:
     c = summary["coarse"]
     lines = [f"images      {c['registered_images']}/{summary['images']['total']} registered"
@@ -88,6 +110,12 @@ def print_summary(summary: dict, cfg=None) -> None:
     for h in summary.get("refinement", []):
         lines.append(_model_line(f"refined {h['iteration'] + 1}", h)
                      + (f"  shift={h['median_keypoint_shift_px']:.2f} px" if "median_keypoint_shift_px" in h else ""))
+    pp = [h["principal_point"] for h in summary.get("refinement", []) if "principal_point" in h]
+    if pp and pp[-1]["mode"] != "fixed":
+        lines.append("principal  " + _principal_point(pp[-1]))
+    ev = summary.get("evidence")
+    if ev:
+        lines.append("checks      " + _checks(ev, len(summary.get("warnings", []))))
     lines.append("stages      " + "  ".join(f"{k}={v['seconds']:.1f}s/{v['peak_memory_mb']:.0f}MB"
                                           for k, v in summary["stages"].items()))
     if summary.get("unregistered"):

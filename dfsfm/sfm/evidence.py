@@ -1,0 +1,177 @@
+"""Checks of a final model against the evidence it was built from, so that a wrong model is not
+reported as a success (`summary.json` `evidence` and `warnings`, the console, the report).
+
+- **Verified pairs the model explains.** Every verified pair of registered images had its inlier
+  matches fit one two-view geometry; a right model's poses and cameras explain most of them (the
+  Sampson distance of each match to the model's epipolar geometry within a few pixels). Wrong
+  pairs that passed verification (a symmetric object's far side) and a model built on them
+  disagree with the rest.
+- **Observations per image.** A right model of the development scenes has 439 (temple_sparse) to
+  6,074 (lund_door) observations per registered image, the embedded textured scene 512; the
+  embedded texture-poor scene's model, whose focal is 17 % off, 44.
+- **The focal length the tracks determine.** The covariance of the final bundle adjustment says
+  how well the tracks fix each camera's focal length. A long lens (a focal of several times the
+  image side) images nearly affinely: focal length and distance trade against each other and
+  the poses rotate with them, so the solution is one of many that fit as well (the issue's
+  long-lens scene: every pose 23 deg off, focal 76 % off, reprojection errors as small as on a
+  right model).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass
+class CheckSettings:
+    """`checks`, checked."""
+
+    focal_max_rel_sigma: float = 0.05
+    pair_max_error_px: float = 8.0
+    pair_min_explained: float = 0.5
+    min_explained_pairs: float = 0.7
+    min_observations_per_image: int = 100
+
+    @classmethod
+    def from_config(cls, c) -> "CheckSettings":
+        from .options import require
+
+        def get(key, default):
+            return c.get(key, default) if c is not None else default
+
+        require(get("focal_max_rel_sigma", 0.05), "checks.focal_max_rel_sigma", lambda v: v > 0,
+                "a fraction of the focal length > 0")
+        require(get("pair_max_error_px", 8.0), "checks.pair_max_error_px", lambda v: v > 0, "a number of pixels > 0")
+        for key, default in (("pair_min_explained", 0.5), ("min_explained_pairs", 0.7)):
+            require(get(key, default), f"checks.{key}", lambda v: 0 <= v <= 1, "a fraction in [0, 1]")
+        require(get("min_observations_per_image", 100), "checks.min_observations_per_image",
+                lambda v: isinstance(v, int) and v >= 0, "an integer >= 0")
+        return cls(float(get("focal_max_rel_sigma", 0.05)), float(get("pair_max_error_px", 8.0)),
+                   float(get("pair_min_explained", 0.5)), float(get("min_explained_pairs", 0.7)),
+                   int(get("min_observations_per_image", 100)))
+
+
+def _skew(t: np.ndarray) -> np.ndarray:
+    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+
+
+def sampson_px(E: np.ndarray, x1: np.ndarray, x2: np.ndarray, focal: float) -> np.ndarray:
+    """Sampson distances of normalised correspondences `x1, x2 (N, 2)` to essential matrix `E`,
+    in pixels of a camera of focal length `focal`."""
+    h1 = np.concatenate([x1, np.ones((len(x1), 1))], 1)
+    h2 = np.concatenate([x2, np.ones((len(x2), 1))], 1)
+    Ex1 = h1 @ E.T
+    Etx2 = h2 @ E
+    num = np.einsum("ij,ij->i", h2, Ex1) ** 2
+    den = Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2
+    return np.sqrt(num / np.maximum(den, 1e-300)) * focal
+
+
+def verified_pair_agreement(rec, db_path: str | Path, max_error_px: float = 8.0,
+                            min_explained: float = 0.5) -> dict:
+    """For every verified pair of the database whose two images the model registered: the share
+    of its inlier matches within `max_error_px` (Sampson) of the model's epipolar geometry. A pair
+    is explained when that share is at least `min_explained`. Returns the counts, the explained
+    share of pairs (None without such pairs) and the worst pairs by name."""
+    import pycolmap
+
+    with pycolmap.Database.open(str(db_path)) as db:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        ids, geoms = db.read_two_view_geometries()
+        by_name = {rec.images[i].name: int(i) for i in rec.reg_image_ids()}
+        keypoints: dict[int, np.ndarray] = {}
+        rows = []
+        for pair_id, g in zip(ids, geoms):
+            a, b = pycolmap.pair_id_to_image_pair(pair_id)
+            ra, rb = by_name.get(names.get(a)), by_name.get(names.get(b))
+            m = np.asarray(g.inlier_matches)
+            if ra is None or rb is None or len(m) == 0:
+                continue
+            for i in (a, b):
+                if i not in keypoints:
+                    keypoints[i] = np.asarray(db.read_keypoints(i), np.float64)[:, :2]
+            ia, ib = rec.images[ra], rec.images[rb]
+            ca, cb = rec.cameras[ia.camera_id], rec.cameras[ib.camera_id]
+            rel = ib.cam_from_world() * ia.cam_from_world().inverse()
+            t = np.asarray(rel.translation, np.float64)
+            if np.linalg.norm(t) < 1e-12:
+                continue
+            E = _skew(t / np.linalg.norm(t)) @ np.asarray(rel.rotation.matrix(), np.float64)
+            x1 = np.asarray(ca.cam_from_img(keypoints[a][m[:, 0]]), np.float64)
+            x2 = np.asarray(cb.cam_from_img(keypoints[b][m[:, 1]]), np.float64)
+            focal = 0.5 * (float(np.mean(ca.params[list(ca.focal_length_idxs())]))
+                           + float(np.mean(cb.params[list(cb.focal_length_idxs())])))
+            d = sampson_px(E, x1, x2, focal)
+            rows.append((names[a], names[b], len(m), float(np.mean(d <= max_error_px))))
+    explained = [r for r in rows if r[3] >= min_explained]
+    worst = sorted(rows, key=lambda r: r[3])[:5]
+    return {"pairs": len(rows), "explained_pairs": len(explained),
+            "explained_share": round(len(explained) / len(rows), 4) if rows else None,
+            "max_error_px": max_error_px, "min_explained": min_explained,
+            "least_explained": [{"pair": [a, b], "inliers": n, "explained": round(f, 3)} for a, b, n, f in worst]}
+
+
+def focal_determination(rec, refine_principal_point: bool = False, refine_distortion: bool = True,
+                        num_threads: int = -1) -> dict[int, dict]:
+    """Per camera: its focal length and the relative standard deviation the tracks leave it
+    (`colmap.camera_covariances` of the final model, with the principal point and k as the final
+    bundle adjustments had them); None where the covariance cannot be estimated."""
+    from .colmap import camera_covariances, parameter_sigma
+
+    _, covs = camera_covariances(rec, refine_principal_point, refine_distortion, num_threads=num_threads)
+    out = {}
+    for cid in rec.cameras:
+        cam = rec.cameras[cid]
+        f_idx = list(cam.focal_length_idxs())
+        focal = float(np.mean(np.asarray(cam.params)[f_idx]))
+        e = covs.get(int(cid))
+        rel = None if e is None else float(np.max(parameter_sigma(e, f_idx)) / focal)
+        out[int(cid)] = {"focal_px": round(focal, 2), "rel_sigma": None if rel is None else round(rel, 5),
+                         "observations": None if e is None else e["observations"]}
+    return out
+
+
+def model_evidence(rec, db_path, settings: CheckSettings, intrinsics_known: bool = False,
+                   refine_principal_point: bool = False, refine_distortion: bool = True,
+                   num_threads: int = -1) -> tuple[dict, list[str]]:
+    """The checks of a final model (see the module docstring) and a warning for each one it
+    fails, naming what was checked and the numbers."""
+    evidence: dict = {}
+    warnings: list[str] = []
+    registered = rec.num_reg_images()
+    per_image = rec.compute_num_observations() / max(registered, 1)
+    evidence["observations_per_image"] = round(per_image, 1)
+    if registered and per_image < settings.min_observations_per_image:
+        warnings.append(f"the model has only {per_image:.0f} observations per registered image ({rec.num_points3D()} "
+                        f"points over {registered} images; checks.min_observations_per_image="
+                        f"{settings.min_observations_per_image}): too little evidence to fix each camera's pose and "
+                        f"intrinsics reliably (a texture-poor scene?)")
+    if db_path is not None and Path(str(db_path)).is_file():
+        pairs = verified_pair_agreement(rec, db_path, settings.pair_max_error_px, settings.pair_min_explained)
+        evidence["verified_pairs"] = pairs
+        share = pairs["explained_share"]
+        if share is not None and share < settings.min_explained_pairs:
+            worst = ", ".join(f"({w['pair'][0]}, {w['pair'][1]}) {100 * w['explained']:.0f} %"
+                              for w in pairs["least_explained"][:3])
+            warnings.append(f"the model explains only {pairs['explained_pairs']} of the {pairs['pairs']} verified pairs "
+                            f"of its images ({100 * share:.0f} %, below checks.min_explained_pairs="
+                            f"{settings.min_explained_pairs:g}: a pair is explained when "
+                            f"{100 * settings.pair_min_explained:.0f} % of its inlier matches lie within "
+                            f"{settings.pair_max_error_px:g} px of the model's epipolar geometry; least explained: "
+                            f"{worst}); wrong pairs (a symmetric or repetitive scene) may have built a wrong model")
+    if not intrinsics_known:
+        focal = focal_determination(rec, refine_principal_point, refine_distortion, num_threads)
+        evidence["focal"] = focal
+        for cid, f in sorted(focal.items()):
+            if f["rel_sigma"] is not None and f["rel_sigma"] > settings.focal_max_rel_sigma:
+                cam = rec.cameras[cid]
+                warnings.append(f"camera {cid} ({cam.width}x{cam.height}): the tracks do not determine its focal length "
+                                f"{f['focal_px']:.0f} px ({f['focal_px'] / max(cam.width, cam.height):.2f} x the longest "
+                                f"side): standard deviation {100 * f['rel_sigma']:.1f} % > checks.focal_max_rel_sigma="
+                                f"{100 * settings.focal_max_rel_sigma:g} %; with a long lens or little depth "
+                                f"variation focal and poses trade against each other, so poses may be wrong too: "
+                                f"give the intrinsics (camera.known_intrinsics=true) or more views with wider baselines")
+    return evidence, warnings
