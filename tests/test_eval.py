@@ -136,8 +136,31 @@ def test_experiment_configs_compose():
     raw = method_config(base, base.methods.dfsfm_unquantized)
     assert raw.quantization.r == 0 and raw.refine.iterations == 0
     assert method_config(base, base.methods.dfsfm_ncc).refine.refiner == "ncc"
-    for name in ("scene_folder", "texture_poor", "eth3d", "imc", "synthetic"):
+    for name in ("scene_folder", "texture_poor", "eth3d", "imc", "synthetic", "hard"):
         assert eval_config([f"dataset={name}"]).dataset.name == name
+
+
+def test_the_hard_scene_benchmark_composes_into_valid_scenes():
+    """experiment=hard_scenes: every scene is a valid generator configuration of its kind, and the
+    peers are the detector-based methods with the global mapper among them."""
+    from dataclasses import replace
+
+    from omegaconf import OmegaConf
+
+    from dfsfm.data.synthetic import SyntheticConfig, validate
+
+    hard = eval_config(["experiment=hard_scenes"])
+    assert list(hard.methods) == ["dfsfm", "dfsfm_unquantized", "sift", "sift_global", "aliked_lightglue"]
+    assert method_config(hard, hard.methods.sift_global).mapping.mapper == "global"
+    assert not hard.camera.known_intrinsics
+    scenes = {k: SyntheticConfig(out="x", **OmegaConf.to_container(v)) for k, v in hard.dataset.scenes.items()}
+    for sc in scenes.values():
+        validate(sc)
+    assert {s.seed for k, s in scenes.items() if k.startswith("texture_poor_ring")} == {0, 1, 2}
+    assert scenes["shiny"].specular > 0 and scenes["long_lens"].fov_deg < 6
+    assert scenes["few_views"].num_views == 4 and scenes["decentred"].principal_dx != 0
+    assert replace(scenes["textured"], out="y") == replace(SyntheticConfig(out="y", **OmegaConf.to_container(
+        eval_config([]).dataset.scenes.textured)))  # the no-regression row is the embedded textured scene
 
 
 def test_bad_dataset_inputs(tmp_path):
