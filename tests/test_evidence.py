@@ -34,7 +34,7 @@ def _unknown_focal_model(tmp_path, **scene):
 @pytest.mark.parametrize("lens", ["long", "normal"])
 def test_a_long_lens_focal_is_flagged_as_undetermined(tmp_path, lens):
     """A focal of 10 x the image width (5.7 deg field of view, 15 deg of orbit from 40 m) is left
-    uncertain by ~8 % by exact tracks with 0.3 px of noise: flagged, naming the option and the
+    uncertain by ~7 % by exact tracks with 0.3 px of noise: flagged, naming the option and the
     way out; a 60 deg lens on the same kind of scene is fixed to 0.2 % and not flagged."""
     scene = ({"fov_deg": 5.7, "orbit_radius": 40.0, "orbit_arc_deg": 15.0} if lens == "long"
              else {"fov_deg": 60.0, "orbit_radius": 4.5, "orbit_arc_deg": 60.0})

@@ -21,7 +21,8 @@ previous/              the results of the run before this one, moved aside when 
 
 The stages' parts live beside it: `inputs` (the images), `cameras`, `stages` (time, memory, fault
 points), `options` (checks, `SfMError`), `colmap` (pycolmap), `match_cache`, `matchers`, `pairs`,
-`orientation`, `filters`, `quantization`, `refinement`, `report`.
+`orientation`, `filters`, `quantization`, `refinement`, `uncertainty` (the refiner's per-observation
+uncertainty file), `evidence` (the final model's checks), `report`.
 """
 
 from __future__ import annotations

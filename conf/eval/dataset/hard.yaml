@@ -6,8 +6,9 @@ name: hard
 type: synthetic
 cache_dir: outputs/hard_scenes
 scenes:
-  # low-textured objects on a texture-less plane, captured all around (the paper's own dataset design)
-  texture_poor_ring_s0: &ring {seed: 0, num_views: 10, width: 640, height: 480, orbit_arc_deg: 360.0,
+  # low-textured objects on a texture-less plane, captured all around (the paper's own dataset design), 22.5 deg apart
+  # (10 views, 36 deg apart: no method built a model of seed 0)
+  texture_poor_ring_s0: &ring {seed: 0, num_views: 16, width: 640, height: 480, orbit_arc_deg: 360.0,
                                texture: texture_poor, background: sky}
   texture_poor_ring_s1: {<<: *ring, seed: 1}
   texture_poor_ring_s2: {<<: *ring, seed: 2}
