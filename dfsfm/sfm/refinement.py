@@ -532,12 +532,13 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
                                 memo.dropped)
                 colmap.set_keypoints(rec, obs.image_id, obs.point2D_idx, xy)
                 if uncertainty is not None:
+                    from ..data.colmap_model import to_colmap_xy
                     from .uncertainty import iteration_record
 
                     reference = np.zeros(len(obs), bool)
                     reference[segments.obs[:, 0]] = True
-                    uncertainty.append(iteration_record(obs.image_id, obs.point2D_idx, obs.point_id, xy, variance,
-                                                        reference))
+                    uncertainty.append(iteration_record(obs.image_id, obs.point2D_idx, obs.point_id, to_colmap_xy(xy),
+                                                        variance, reference))
                 shift = np.linalg.norm(xy - obs.xy, axis=1)
                 counts, edges = np.histogram(shift, bins=SHIFT_BINS_PX)
                 stat.update({"tracks": int(len(starts) - 1), "segments": int(len(segments.obs)),
