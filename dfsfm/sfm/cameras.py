@@ -190,8 +190,7 @@ def principal_point_choice(rec, settings: PrincipalPointSettings, refine_distort
     if settings.mode != "auto":
         out["refined"] = settings.mode == "refine"
         return out
-    evidence = principal_point_evidence(rec, max_iterations, num_threads, refine_distortion, function_tolerance)
-    cameras = evidence.get("cameras", {})
+    cameras = principal_point_evidence(rec, max_iterations, num_threads, refine_distortion, function_tolerance)
     held = []
     for cid, e in cameras.items():
         cam = rec.cameras[cid]

@@ -639,20 +639,52 @@ def parameter_sigma(entry: dict, indices) -> np.ndarray:
 def principal_point_evidence(rec: pycolmap.Reconstruction, max_iterations: int = 100, num_threads: int = -1,
                              refine_distortion: bool = True, function_tolerance: float = 1e-6) -> dict:
     """What the tracks say about each camera's principal point: `camera_covariances` with the
-    principal points free. Returns `cameras`: per camera id `principal_point` (the free solution,
-    COLMAP pixels), `shift_px` (from the current one), `sigma_px` (per axis) and `observations`;
-    and `rec`, the adjusted copy. No `cameras` when the covariance cannot be estimated."""
+    principal points free. Per camera id: `shift_px` (of the free solution from the current
+    principal point), `sigma_px` (per axis) and `observations`; empty when the covariance cannot
+    be estimated."""
     trial, covs = camera_covariances(rec, True, refine_distortion, max_iterations, num_threads, function_tolerance)
-    if not covs:
-        return {}
     per_camera = {}
     for cid, e in covs.items():
         pp_idx = list(trial.cameras[cid].principal_point_idxs())
-        new_pp = e["params"][pp_idx]
-        old_pp = np.asarray(rec.cameras[cid].params)[pp_idx]
-        per_camera[cid] = {"principal_point": new_pp.tolist(), "shift_px": (new_pp - old_pp).tolist(),
-                           "sigma_px": parameter_sigma(e, pp_idx).tolist(), "observations": e["observations"]}
-    return {"cameras": per_camera, "rec": trial}
+        shift = e["params"][pp_idx] - np.asarray(rec.cameras[cid].params)[pp_idx]
+        per_camera[cid] = {"shift_px": shift.tolist(), "sigma_px": parameter_sigma(e, pp_idx).tolist(),
+                           "observations": e["observations"]}
+    return per_camera
+
+
+def verified_pair_geometry(rec: pycolmap.Reconstruction, db_path: str | Path):
+    """For every verified pair of the database whose two images `rec` registered (matched by
+    name): `(name0, name1, E, x0, x1, focal)` — the model's essential matrix of the pair
+    (cam1_from_cam0, unit baseline), the pair's inlier matches as normalised camera coordinates
+    (N, 2) each (the model's cameras, distortion removed) and the pair's mean focal length (px).
+    Pairs without inliers or without a baseline are left out."""
+    with pycolmap.Database.open(str(db_path)) as db:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        ids, geoms = db.read_two_view_geometries()
+        by_name = {rec.images[i].name: int(i) for i in rec.reg_image_ids()}
+        keypoints: dict[int, np.ndarray] = {}
+        for pair_id, g in zip(ids, geoms):
+            a, b = pycolmap.pair_id_to_image_pair(pair_id)
+            ra, rb = by_name.get(names.get(a)), by_name.get(names.get(b))
+            m = np.asarray(g.inlier_matches).reshape(-1, 2)
+            if ra is None or rb is None or len(m) == 0:
+                continue
+            ia, ib = rec.images[ra], rec.images[rb]
+            rel = ib.cam_from_world() * ia.cam_from_world().inverse()
+            t = np.asarray(rel.translation, np.float64)
+            if np.linalg.norm(t) < 1e-12:
+                continue
+            for i in (a, b):
+                if i not in keypoints:
+                    keypoints[i] = np.asarray(db.read_keypoints(i), np.float64)[:, :2]
+            tx, ty, tz = t / np.linalg.norm(t)
+            E = np.array([[0, -tz, ty], [tz, 0, -tx], [-ty, tx, 0]]) @ np.asarray(rel.rotation.matrix(), np.float64)
+            ca, cb = rec.cameras[ia.camera_id], rec.cameras[ib.camera_id]
+            x0 = np.asarray(ca.cam_from_img(keypoints[a][m[:, 0]]), np.float64)
+            x1 = np.asarray(cb.cam_from_img(keypoints[b][m[:, 1]]), np.float64)
+            focal = 0.5 * (float(np.mean(ca.params[list(ca.focal_length_idxs())]))
+                           + float(np.mean(cb.params[list(cb.focal_length_idxs())])))
+            yield names[a], names[b], E, x0, x1, focal
 
 
 class TopologyAdjuster:

@@ -54,10 +54,6 @@ class CheckSettings:
                    int(get("min_observations_per_image", 100)))
 
 
-def _skew(t: np.ndarray) -> np.ndarray:
-    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-
-
 def sampson_px(E: np.ndarray, x1: np.ndarray, x2: np.ndarray, focal: float) -> np.ndarray:
     """Sampson distances of normalised correspondences `x1, x2 (N, 2)` to essential matrix `E`,
     in pixels of a camera of focal length `focal`."""
@@ -76,36 +72,10 @@ def verified_pair_agreement(rec, db_path: str | Path, max_error_px: float = 8.0,
     of its inlier matches within `max_error_px` (Sampson) of the model's epipolar geometry. A pair
     is explained when that share is at least `min_explained`. Returns the counts, the explained
     share of pairs (None without such pairs) and the worst pairs by name."""
-    import pycolmap
+    from .colmap import verified_pair_geometry
 
-    with pycolmap.Database.open(str(db_path)) as db:
-        names = {im.image_id: im.name for im in db.read_all_images()}
-        ids, geoms = db.read_two_view_geometries()
-        by_name = {rec.images[i].name: int(i) for i in rec.reg_image_ids()}
-        keypoints: dict[int, np.ndarray] = {}
-        rows = []
-        for pair_id, g in zip(ids, geoms):
-            a, b = pycolmap.pair_id_to_image_pair(pair_id)
-            ra, rb = by_name.get(names.get(a)), by_name.get(names.get(b))
-            m = np.asarray(g.inlier_matches)
-            if ra is None or rb is None or len(m) == 0:
-                continue
-            for i in (a, b):
-                if i not in keypoints:
-                    keypoints[i] = np.asarray(db.read_keypoints(i), np.float64)[:, :2]
-            ia, ib = rec.images[ra], rec.images[rb]
-            ca, cb = rec.cameras[ia.camera_id], rec.cameras[ib.camera_id]
-            rel = ib.cam_from_world() * ia.cam_from_world().inverse()
-            t = np.asarray(rel.translation, np.float64)
-            if np.linalg.norm(t) < 1e-12:
-                continue
-            E = _skew(t / np.linalg.norm(t)) @ np.asarray(rel.rotation.matrix(), np.float64)
-            x1 = np.asarray(ca.cam_from_img(keypoints[a][m[:, 0]]), np.float64)
-            x2 = np.asarray(cb.cam_from_img(keypoints[b][m[:, 1]]), np.float64)
-            focal = 0.5 * (float(np.mean(ca.params[list(ca.focal_length_idxs())]))
-                           + float(np.mean(cb.params[list(cb.focal_length_idxs())])))
-            d = sampson_px(E, x1, x2, focal)
-            rows.append((names[a], names[b], len(m), float(np.mean(d <= max_error_px))))
+    rows = [(a, b, len(x0), float(np.mean(sampson_px(E, x0, x1, focal) <= max_error_px)))
+            for a, b, E, x0, x1, focal in verified_pair_geometry(rec, db_path)]
     explained = [r for r in rows if r[3] >= min_explained]
     worst = sorted(rows, key=lambda r: r[3])[:5]
     return {"pairs": len(rows), "explained_pairs": len(explained),

@@ -74,7 +74,8 @@ def _principal_point(choice: dict) -> str:
     cams = "; ".join(f"camera {c} {'moved' if choice['refined'] else 'would move'} "
                      f"{e['shift_px'][0]:.1f}/{e['shift_px'][1]:.1f} px, sigma {e['sigma_px'][0]:.2f}/"
                      f"{e['sigma_px'][1]:.2f} px" for c, e in list(choice.get("cameras", {}).items())[:3])
-    return f" {state} in the last iteration ({choice['mode']})" + (f": {cams}" if cams else "") + (
+    when = " in the last iteration" if choice["mode"] == "auto" else ""  # refine: in every iteration
+    return f" {state}{when} ({choice['mode']})" + (f": {cams}" if cams else "") + (
         f" [{choice['why']}]" if choice.get("why") else "")
 
 
