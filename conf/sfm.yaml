@@ -72,6 +72,9 @@ mapping:
   min_num_matches: 15
   min_model_size: 3
   attempts: 3           # incremental: a model that leaves images out is rebuilt with the next seeds; the best is kept
+  fallback: global      # incremental, still leaving images out: the global mapper's model is kept instead when it
+                        # registers more images and explains >= checks.min_explained_pairs of its verified pairs
+                        # (none: off)
   init_min_tri_angle: 4.0  # degrees; COLMAP's 16 finds no initial pair in small-baseline captures (5 views within 5 deg)
 
 checks:                 # the final model against its evidence (sfm/evidence.py): a failed check is a warning

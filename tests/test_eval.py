@@ -157,6 +157,8 @@ def test_the_hard_scene_benchmark_composes_into_valid_scenes():
     for sc in scenes.values():
         validate(sc)
     assert {s.seed for k, s in scenes.items() if k.startswith("texture_poor_ring")} == {0, 1, 2}
+    low = [s for k, s in scenes.items() if k.startswith("low_texture_ring")]
+    assert {s.seed for s in low} == {0, 1, 2} and all(s.grain > 0 and s.texture == "texture_poor" for s in low)
     assert scenes["shiny"].specular > 0 and scenes["long_lens"].fov_deg < 6
     assert scenes["few_views"].num_views == 4 and scenes["decentred"].principal_dx != 0
     assert replace(scenes["textured"], out="y") == replace(SyntheticConfig(out="y", **OmegaConf.to_container(

@@ -229,3 +229,36 @@ def test_hard_case_options_are_checked(tmp_path):
     for bad in (dict(specular=1.5), dict(shininess=0), dict(principal_dx=400), dict(object_spread=-1)):
         with pytest.raises(SyntheticError):
             generate(SyntheticConfig(out=str(tmp_path / "x"), **SMALL, **bad), progress=False)
+
+
+def test_grain_adds_faint_fine_texture_to_texture_poor_surfaces():
+    """`grain` gives texture-poor surfaces a fine texture at pixel scale, far fainter than the
+    textured scene's, with the same geometry (depth) and without changing scenes that do not set it."""
+    import cv2
+
+    from dfsfm.data.synthetic import build_scene, render_view
+
+    opts = dict(out="unused", seed=2, width=200, height=150, num_views=2, orbit_arc_deg=60.0, background="sky",
+                noise_std=0.0, supersample=1)
+
+    def view(**kw):
+        scene = build_scene(SyntheticConfig(**opts, **kw))
+        return render_view(scene, scene.poses[0], 1, True, np.random.default_rng(0), 0.0)
+
+    def fine_energy(image, depth):  # median Laplacian energy on surfaces (away from silhouettes)
+        g = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY).astype(np.float64)
+        lap = cv2.Laplacian(cv2.GaussianBlur(g, (0, 0), 0.7), cv2.CV_64F) ** 2
+        inner = cv2.erode((depth > 0).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        edges = cv2.dilate(cv2.Canny((depth * 20).astype(np.uint8), 1, 2), np.ones((5, 5), np.uint8)) > 0
+        return np.median(lap[inner & ~edges])
+
+    poor, d_poor = view(texture="texture_poor")
+    grain, d_grain = view(texture="texture_poor", grain=0.1)
+    textured, _ = view(texture="textured")
+    np.testing.assert_array_equal(d_poor, d_grain)
+    e_poor, e_grain, e_textured = fine_energy(poor, d_poor), fine_energy(grain, d_grain), fine_energy(textured, d_poor)
+    assert e_grain > 3 * e_poor
+    assert e_textured > 3 * e_grain
+    np.testing.assert_array_equal(view(texture="texture_poor", grain=0.0)[0], poor)
+    with pytest.raises(SyntheticError, match="grain"):
+        generate(SyntheticConfig(out="unused", **SMALL, grain=0.8), progress=False)

@@ -91,3 +91,74 @@ def test_verification_as_two_cameras_finds_the_same_geometry(tmp_path):
         with pycolmap.Database.open(str(db)) as opened:  # the database keeps its one camera
             assert [c.camera_id for c in opened.read_all_cameras()] == [1]
     assert counts[False] >= 58 and abs(counts[True] - counts[False]) <= 2
+
+
+def _ring_of_short_tracks(path, n=10, per_view=150, seed=0):
+    """A ring of `n` cameras looking at the centre; the views (i, i+1, i+2) share their own 3D
+    points, so no track is longer than three views (the short tracks of a texture-poor ring, the
+    global mapper's minimum). Returns the true cam_from_world poses by image name."""
+    from dfsfm.geometry import Pose
+    from dfsfm.sfm.colmap import verify_matches
+
+    rng = np.random.default_rng(seed)
+    cam = Camera("SIMPLE_RADIAL", 640, 480, np.array([500.0, 320.0, 240.0, 0.0]))
+    poses = {}
+    for k in range(n):
+        a = 2 * np.pi * k / n
+        centre = np.array([4 * np.cos(a), 4 * np.sin(a), 1.0])
+        z = -centre / np.linalg.norm(centre)
+        x = np.cross(z, [0, 0, 1.0]); x /= np.linalg.norm(x)
+        R = np.stack([x, np.cross(z, x), z])
+        poses[f"{k}.png"] = Pose(R, -R @ centre)
+    names = list(poses)
+    kps = {v: [] for v in range(n)}
+    matches = {}
+    for i in range(n):
+        X = rng.uniform(-1, 1, (per_view, 3))
+        views = [(i + s) % n for s in range(3)]
+        index = {}
+        for v in views:
+            start = sum(len(b) for b in kps[v])
+            kps[v].append(cam.project(poses[names[v]].transform(X))[0] + rng.normal(scale=0.3, size=(per_view, 2)))
+            index[v] = start + np.arange(per_view)
+        for a in views:
+            for b in views:
+                if a < b:
+                    matches.setdefault((a + 1, b + 1), []).append(np.stack([index[a], index[b]], 1))
+    matches = {p: np.concatenate(m) for p, m in matches.items()}
+    write_database(path, {1: (cam, False)}, [(v + 1, names[v], 1) for v in range(n)],
+                   {v + 1: np.concatenate(k) for v, k in kps.items()}, matches)
+    assert verify_matches(path, [(names[a - 1], names[b - 1]) for a, b in matches], 2.0) == []
+    return poses
+
+
+def test_the_global_mapper_is_kept_when_it_registers_more_and_agrees_with_the_pairs(tmp_path):
+    """`mapping.fallback=global` (pipeline._global_fallback): where the incremental mapper left
+    images out, the global mapper's model of the same verified pairs replaces it when it
+    registers more images and explains the verified pairs; a model that does not explain them
+    (here: an impossibly strict explanation threshold) is not kept."""
+    from types import SimpleNamespace
+
+    from dfsfm.geometry import relative_pose, relative_pose_error
+    from dfsfm.sfm import colmap
+    from dfsfm.sfm.pipeline import _global_fallback
+    from helpers import sfm_config
+
+    db = tmp_path / "database.db"
+    truth = _ring_of_short_tracks(db)
+    images = SimpleNamespace(image_dir=tmp_path / "images", names=sorted(truth))
+    (tmp_path / "images").mkdir()
+    summary = {}
+    kept = _global_fallback(sfm_config(), db, images, tmp_path / "models", {}, [], True, summary)
+    assert summary["mapping_fallback"]["kept"] and summary["mapping_fallback"]["explained_share"] > 0.9
+    rec = max(kept.values(), key=lambda m: m.num_reg_images())
+    assert rec.num_reg_images() == len(truth)
+    est = {rec.images[i].name: colmap.pose_from_colmap(rec.images[i].cam_from_world()) for i in rec.reg_image_ids()}
+    names = sorted(est)
+    errors = [relative_pose_error(relative_pose(truth[a], truth[b]), relative_pose(est[a], est[b]))[0]
+              for k, a in enumerate(names) for b in names[k + 1:]]
+    assert np.max(errors) < 1.0  # degrees
+    summary = {}
+    strict = sfm_config(**{"checks.pair_max_error_px": 1e-4})
+    assert _global_fallback(strict, db, images, tmp_path / "models2", {}, [], True, summary) == {}
+    assert not summary["mapping_fallback"]["kept"] and summary["mapping_fallback"]["global_registered"] == len(truth)

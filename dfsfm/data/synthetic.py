@@ -12,7 +12,9 @@ for a decentred principal point, as in a cropped image):
 - ``texture=textured``: real-photo textures (scikit-image's bundled sample images) and procedural
   ones (fractal noise, cells, stripes), prefiltered with a mip pyramid.
 - ``texture=texture_poor``: nearly uniform matte albedo (a few percent of low-frequency variation)
-  with gentle shading: the surfaces that defeat keypoint detectors.
+  with gentle shading: the surfaces that defeat keypoint detectors. ``grain`` > 0 adds a faint fine
+  grain (plaster, paint, sand: low-textured rather than texture-less surfaces, as in the
+  detector-free SfM paper's texture-poor dataset); at 0 only edges and shading remain to match.
 
 Conventions: world z is up; cameras are `cam_from_world` with OpenCV axes; pixel centre of the
 top-left pixel at (0, 0); depth maps hold z-depth (camera-frame z) per pixel centre, 0 where a ray
@@ -75,6 +77,8 @@ class SyntheticConfig:
     texture: str = "textured"  # textured | texture_poor
     texture_source: str = "mixed"  # mixed | photo | procedural (textured variant only)
     texel_density: float = 160.0  # texture pixels per metre
+    grain: float = 0.0  # texture_poor: contrast of a fine albedo grain (e.g. 0.08: +-4 %), as on plaster, paint or sand
+    grain_size: float = 0.03  # its blobs' size, metres (at least 4 texels)
     num_objects: int = 6
     object_spread: float = 0.0  # orbit: objects within +-this many metres of the centre (0: 0.35 x orbit_radius, >= 0.6)
     specular: float = 0.0  # shiny objects: strength of a white Blinn-Phong highlight that moves with the camera (0-1)
@@ -151,11 +155,14 @@ def _procedural(rng, size: int = 512) -> np.ndarray:
     return np.clip(tex, 0, 1).astype(np.float32)
 
 
-def _poor(rng, size: int = 256, base: int = 2) -> np.ndarray:
-    """Nearly uniform matte albedo: one colour, +-3 % low-frequency variation (`base` blobs across)."""
+def _poor(rng, size: int = 256, base: int = 2, grain: float = 0.0, grain_base: int = 64) -> np.ndarray:
+    """Nearly uniform matte albedo: one colour, +-3 % low-frequency variation (`base` blobs across),
+    and with `grain` > 0 a fine grain of that contrast (`grain_base` blobs across, two octaves)."""
     color = rng.uniform(0.45, 0.9, size=3).astype(np.float32)
     color = 0.7 * color + 0.3 * color.mean()  # desaturated, like painted or plastic surfaces
     var = 1.0 + 0.06 * (_fbm(rng, size, octaves=2, base=base) - 0.5)
+    if grain > 0:
+        var = var + grain * (_fbm(rng, size, octaves=2, base=grain_base) - 0.5)
     return (color * var[..., None]).astype(np.float32)
 
 
@@ -373,7 +380,10 @@ def _textures(cfg: SyntheticConfig, rng, count: int, background_extent: float) -
         if cfg.texture == "texture_poor":
             # the objects' mottling has 2 blobs per 256 texels (1.6 m at 160 texels/m)
             blobs = max(2, int(round(2 * background_extent * cfg.texel_density / 128))) if background else 2
-            img = _poor(rng, 1024 if background else 256, base=blobs)
+            size = 1024 if background else 256
+            metres = 2 * background_extent if background else size / cfg.texel_density
+            grain_base = int(np.clip(round(metres / cfg.grain_size), 2, size // 8))  # 2 octaves: >= 4 texels a blob
+            img = _poor(rng, size, base=blobs, grain=cfg.grain, grain_base=grain_base)
         elif cfg.texture_source == "photo" or (cfg.texture_source == "mixed" and i % 2 == 0):
             img = _load_photo(photos[i % len(photos)])
         else:
@@ -742,6 +752,8 @@ def validate(cfg: SyntheticConfig) -> None:
     if abs(cfg.principal_dx) >= cfg.width / 2 or abs(cfg.principal_dy) >= cfg.height / 2:
         raise SyntheticError(f"principal_dx={cfg.principal_dx}, principal_dy={cfg.principal_dy} must put the "
                              f"principal point inside the {cfg.width}x{cfg.height} image")
+    if not 0 <= cfg.grain <= 0.5 or cfg.grain_size <= 0:
+        raise SyntheticError(f"grain={cfg.grain} must be in [0, 0.5] and grain_size={cfg.grain_size} > 0 (metres)")
     if not 0 <= cfg.specular <= 1 or cfg.shininess <= 0 or cfg.object_spread < 0:
         raise SyntheticError(f"specular={cfg.specular} must be in [0, 1], shininess={cfg.shininess} > 0 and "
                              f"object_spread={cfg.object_spread} >= 0")

@@ -52,6 +52,7 @@ log = logging.getLogger("dfsfm")
 
 # ---- the task ------------------------------------------------------------------------------------
 MAPPERS = ("incremental", "global", "known_poses")
+FALLBACKS = ("global", "none")
 
 
 def validate_config(cfg: DictConfig) -> None:
@@ -75,6 +76,8 @@ def validate_config(cfg: DictConfig) -> None:
         number("mapping.attempts", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1")
         require(cfg.mapping.mapper, "mapping.mapper", lambda v: v in MAPPERS, f"one of {', '.join(MAPPERS)}",
                 number=False)
+        require(OmegaConf.select(cfg, "mapping.fallback", default="none"), "mapping.fallback",
+                lambda v: v in FALLBACKS, f"one of {', '.join(FALLBACKS)}", number=False)
         for option in ("verification.min_inlier_ratio", "verification.weak_pair_min_inlier_ratio"):
             number(option, lambda v: 0 <= v < 1, "a number in [0, 1)")
         number("verification.keep_top_k", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1")
@@ -353,6 +356,10 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
                     if models and max(m.num_reg_images() for m in models.values()) == len(images.names):
                         break
                 summary["mapping_attempts"] = attempts
+                if cfg.mapping.get("fallback", "none") == "global" and (
+                        not models or max(m.num_reg_images() for m in models.values()) < len(images.names)):
+                    models = _global_fallback(cfg, db_path, images, models_dir, models, rejected,
+                                              distortion["mapping"]["refined"], summary)
             elif cfg.mapping.mapper == "global":
                 try:
                     models = colmap.map_global(db_path, images.image_dir, models_dir, cfg.num_threads,
@@ -657,6 +664,48 @@ def _without_degenerate(models: dict, rejected: list[str]) -> dict:
         else:
             kept[k] = rec
     return kept
+
+
+def _global_fallback(cfg: DictConfig, db_path: Path, images: ImageSet, models_dir: Path, models: dict,
+                     rejected: list[str], refine_distortion: bool, summary: dict) -> dict:
+    """The incremental mapper left images out (texture-poor rings break into pieces whose tracks
+    do not connect): build the global mapper's model of the same verified pairs (rotation
+    averaging needs pairs, not tracks) and keep it when it registers more images and its epipolar
+    geometry explains at least `checks.min_explained_pairs` of the verified pairs of its images (a
+    model built on a symmetric object's wrong pairs explains few). Records the comparison in
+    `summary["mapping_fallback"]`."""
+    from . import colmap
+    from .evidence import CheckSettings, verified_pair_agreement
+
+    checks = CheckSettings.from_config(cfg.get("checks"))
+    try:
+        found = colmap.map_global(db_path, images.image_dir, models_dir / "global", cfg.num_threads, cfg.seed,
+                                  cfg.mapping.min_num_matches, refine_distortion=refine_distortion)
+    except RuntimeError as e:
+        log.warning("global mapping (fallback) failed: %s", error_line(e))
+        found = {}
+    found = _without_degenerate(found, rejected)
+    before = max((m.num_reg_images() for m in models.values()), default=0)
+    record = {"incremental_registered": before, "global_registered": 0, "explained_share": None, "kept": False}
+    if found:
+        best = min(found.values(), key=_model_rank)
+        agreement = verified_pair_agreement(best, db_path, checks.pair_max_error_px, checks.pair_min_explained)
+        share = agreement["explained_share"]
+        record.update(global_registered=best.num_reg_images(), explained_share=share,
+                      kept=best.num_reg_images() > before and share is not None
+                      and share >= checks.min_explained_pairs)
+    summary["mapping_fallback"] = record
+    if record["kept"]:
+        log.info("mapping: the incremental mapper registered %d of %d images; the global mapper's model registers "
+                 "%d and explains %.0f %% of its verified pairs: kept", before, len(images.names),
+                 record["global_registered"], 100 * record["explained_share"])
+        return found
+    if found:
+        log.info("mapping: the global mapper's model (%d images, %s of its verified pairs explained) is not kept "
+                 "(checks.min_explained_pairs=%g)", record["global_registered"],
+                 "none" if record["explained_share"] is None else f"{100 * record['explained_share']:.0f} %",
+                 checks.min_explained_pairs)
+    return models
 
 
 def _model_rank(rec):

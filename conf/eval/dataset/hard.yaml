@@ -6,15 +6,21 @@ name: hard
 type: synthetic
 cache_dir: outputs/hard_scenes
 scenes:
-  # low-textured objects on a texture-less plane, captured all around (the paper's own dataset design), 22.5 deg apart
-  # (10 views, 36 deg apart: no method built a model of seed 0)
+  # low-textured objects on a low-textured plane, captured all around (the paper's own dataset design), 22.5 deg
+  # apart: uniform paint with a faint fine grain (+-4 %), which keypoint detectors' contrast thresholds miss
+  low_texture_ring_s0: &low {seed: 0, num_views: 16, width: 640, height: 480, orbit_arc_deg: 360.0,
+                             texture: texture_poor, grain: 0.08, background: sky}
+  low_texture_ring_s1: {<<: *low, seed: 1}
+  low_texture_ring_s2: {<<: *low, seed: 2}
+  # texture-less: the same without the grain, only edges and shading to match (no method registers a third of
+  # the views; 10 views, 36 deg apart: no method built a model of seed 0)
   texture_poor_ring_s0: &ring {seed: 0, num_views: 16, width: 640, height: 480, orbit_arc_deg: 360.0,
                                texture: texture_poor, background: sky}
   texture_poor_ring_s1: {<<: *ring, seed: 1}
   texture_poor_ring_s2: {<<: *ring, seed: 2}
-  # shiny objects: a white Blinn-Phong highlight that moves with the camera, on a low-texture plane
+  # shiny objects: a white Blinn-Phong highlight that moves with the camera, on low-textured surfaces
   shiny: {seed: 0, num_views: 10, width: 640, height: 480, orbit_arc_deg: 180.0, texture: texture_poor,
-          background: sky, specular: 0.7, shininess: 30.0}
+          grain: 0.08, background: sky, specular: 0.7, shininess: 30.0}
   # a long lens: focal 10 x the image width (5.7 deg), 5 views over 12 deg of orbit from 40 m
   long_lens: {seed: 0, num_views: 5, width: 640, height: 480, fov_deg: 5.7, orbit_radius: 40.0,
               object_spread: 1.5, orbit_arc_deg: 12.0, texture: textured}
