@@ -4,6 +4,7 @@ defaults:
   - matcher: xfeat_star
   - pairs: exhaustive
   - override hydra/job_logging: console
+  - override hydra/help: sfm   # python sfm.py --help: conf/hydra/help/sfm.yaml
   - _self_
 
 images: null            # a folder of images, or a scene folder (images/ inside)
@@ -94,6 +95,8 @@ refine:                 # iterative refinement: multi-view track refinement + bu
   ba_ta_rounds: 5       # bundle adjustment / topology adjustment alternations per iteration
   max_error: 3.0        # epsilon (px): topology adjustment's complete / merge / filter threshold
   min_tri_angle: 1.5    # degrees: points seen under a smaller angle are filtered
+  max_sigma_ratio: 0    # > 0: a refined observation whose heatmap sigma exceeds this x the iteration's median (and
+                        # max_error) leaves its track before bundle adjustment (uncertainty.h5 keeps it); 0: off
   ba_max_iterations: 100
   ba_function_tolerance: 1.0e-6  # BA stops when an iteration lowers the cost by less than this fraction (0: COLMAP's, all ba_max_iterations)
   max_edge: 1024        # refiner features at most this many pixels on the longest side (0: full size)

@@ -386,6 +386,7 @@ def test_known_poses_mode_keeps_poses_fixed(scene, random_ckpt, tmp_path):
     ({"refine.refiner": "magic"}, "refine.refiner='magic'"),
     ({"refine.ckpt": "/nonexistent/refiner.pt"}, "refine.ckpt=/nonexistent/refiner.pt: no such checkpoint"),
     ({"refine.precision": "half"}, "refine.precision='half'"),
+    ({"refine.max_sigma_ratio": 0.5}, "refine.max_sigma_ratio=0.5"),
 ])
 def test_bad_refine_options(scene, tmp_path, override, message):
     with pytest.raises(SfMError, match=message.replace(".", r"\.")):
@@ -507,3 +508,34 @@ def test_model_tracks_against_the_true_cameras(scene, coarse):
     colmap.set_keypoints(rec, obs.image_id, obs.point2D_idx, exact)
     after = true_camera_reprojection(rec, poses, Ks)
     assert np.nanmax(after) < 1e-4
+
+
+def test_uncertain_observations_are_those_far_above_the_median_sigma():
+    from dfsfm.sfm.refinement import uncertain_mask
+
+    sigma = np.array([0.0, 1.0, 1.0, 1.2, 0.8, 5.0, 0.0, 9.0, 2.0])  # references at 0 and 6
+    mask, threshold = uncertain_mask(sigma ** 2, np.array([0, 6]), ratio=2.0, floor_px=2.0)
+    assert threshold == pytest.approx(2.0 * np.median([1.0, 1.0, 1.2, 0.8, 5.0, 9.0, 2.0]))
+    assert mask.tolist() == [False, False, False, False, False, True, False, True, False]
+    mask, threshold = uncertain_mask(sigma ** 2, np.array([0, 6]), ratio=2.0, floor_px=6.0)
+    assert threshold == 6.0 and mask.tolist() == [False] * 7 + [True, False]  # the floor wins
+
+
+def test_refinement_drops_what_the_refiner_cannot_place(scene, coarse, tmp_path):
+    """refine.max_sigma_ratio: the observations far above the median heatmap sigma leave their
+    tracks before bundle adjustment (topology adjustment completes back only those within
+    refine.max_error of the adjusted reprojection), so far fewer of them reach the final model."""
+    from dfsfm.sfm.uncertainty import read_uncertainty
+
+    summary = refine_existing(scene, coarse, tmp_path / "sigma", **{"refine.iterations": 1,
+                                                                    "refine.max_sigma_ratio": 2.0})
+    (h,) = summary["refinement"]
+    assert 0 < h["uncertain"]["dropped_observations"] < 0.2 * h["uncertain"]["of"]
+    u = read_uncertainty(tmp_path / "sigma" / "uncertainty.h5")[0]
+    high = u["sigma_px"] > h["uncertain"]["sigma_threshold_px"]
+    assert high.sum() == h["uncertain"]["dropped_observations"]
+    off = refine_existing(scene, coarse, tmp_path / "all", **{"refine.iterations": 1})
+    assert "uncertain" not in off["refinement"][0]
+    u_off = read_uncertainty(tmp_path / "all" / "uncertainty.h5")[0]
+    high_off = u_off["sigma_px"] > h["uncertain"]["sigma_threshold_px"]
+    assert u["in_final"][high].mean() < 0.8 * u_off["in_final"][high_off].mean()

@@ -518,6 +518,17 @@ def set_keypoints(rec: pycolmap.Reconstruction, image_id: np.ndarray, point2D_id
     rec.update_point_3d_errors()
 
 
+def delete_observations(rec: pycolmap.Reconstruction, image_id: np.ndarray, point2D_idx: np.ndarray) -> int:
+    """Remove observations `(image_id, point2D_idx)` from their tracks (a track left with one view
+    goes, as COLMAP does); returns how many were removed."""
+    removed = 0
+    for iid, idx in zip(np.asarray(image_id).tolist(), np.asarray(point2D_idx).tolist()):
+        if rec.images[int(iid)].points2D[int(idx)].has_point3D():
+            rec.delete_observation(int(iid), int(idx))
+            removed += 1
+    return removed
+
+
 def farthest_views(rec: pycolmap.Reconstruction) -> tuple[int, int]:
     """Image ids of the two registered images whose camera centres are farthest apart."""
     ids = sorted(int(i) for i in rec.reg_image_ids())

@@ -398,6 +398,7 @@ class RefineSettings:
     feature_memory_mb: int
     precision: str = "auto"
     ba_function_tolerance: float = 1e-6
+    max_sigma_ratio: float = 0.0  # 0: keep every refined observation, whatever its uncertainty
 
     @classmethod
     def from_config(cls, r) -> "RefineSettings":
@@ -416,10 +417,14 @@ class RefineSettings:
         need("precision", lambda v: v in PRECISIONS, f"one of {', '.join(PRECISIONS)}")
         need("ba_function_tolerance", lambda v: isinstance(v, (int, float)) and v >= 0,
              "a number >= 0 (0: always ba_max_iterations)")
+        require(r.get("max_sigma_ratio", 0.0), "refine.max_sigma_ratio",
+                lambda v: isinstance(v, (int, float)) and (v == 0 or v >= 1),
+                "0 (off) or a ratio >= 1 to the median uncertainty")
         return cls(int(r.iterations), refiner_kind(r.refiner), int(r.max_views), str(r.reference), int(r.ba_ta_rounds),
                    bool(r.topology), float(r.max_error), float(r.min_tri_angle), int(r.ba_max_iterations),
                    resolve_device(str(r.device)), int(r.max_edge), int(r.chunk_observations), int(r.batch_tracks),
-                   int(r.feature_memory_mb), str(r.precision), float(r.ba_function_tolerance))
+                   int(r.feature_memory_mb), str(r.precision), float(r.ba_function_tolerance),
+                   float(r.get("max_sigma_ratio", 0.0)))
 
 
 def load_configured_refiner(r):
@@ -539,6 +544,11 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
                     reference[segments.obs[:, 0]] = True
                     uncertainty.append(iteration_record(obs.image_id, obs.point2D_idx, obs.point_id, to_colmap_xy(xy),
                                                         variance, reference))
+                if settings.max_sigma_ratio > 0:
+                    with timed("uncertain"):
+                        stat["uncertain"] = drop_uncertain(rec, obs.image_id, obs.point2D_idx, variance,
+                                                           segments.obs[:, 0], settings.max_sigma_ratio,
+                                                           settings.max_error)
                 shift = np.linalg.norm(xy - obs.xy, axis=1)
                 counts, edges = np.histogram(shift, bins=SHIFT_BINS_PX)
                 stat.update({"tracks": int(len(starts) - 1), "segments": int(len(segments.obs)),
@@ -589,6 +599,33 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
         log.info("refinement %d: %d points, %d observations, reprojection error %.3f px (%.1f s)", it,
                  stat["points"], stat["observations"], stat["mean_reprojection_error"], stat["seconds"])
     return history
+
+
+def uncertain_mask(variance: np.ndarray, references: np.ndarray, ratio: float, floor_px: float) -> tuple[np.ndarray, float]:
+    """Query observations the refiner cannot place: heatmap sigma above `ratio` x the median sigma
+    of the queries and above `floor_px` (sigma is the spread of the heatmap around the refined
+    location; on synthetic scenes with exact ground truth the observations in the top 5 % of sigma
+    are > 5 px off in two cases of three). References (not moved) are never uncertain.
+    Returns `(mask (N,), the sigma threshold in px)`."""
+    sigma = np.sqrt(np.maximum(np.asarray(variance, np.float64), 0))
+    query = np.ones(len(sigma), bool)
+    query[np.asarray(references, int)] = False
+    if not query.any():
+        return np.zeros(len(sigma), bool), float("nan")
+    threshold = max(float(ratio) * float(np.median(sigma[query])), float(floor_px))
+    return query & (sigma > threshold), threshold
+
+
+def drop_uncertain(rec, image_id: np.ndarray, point2D_idx: np.ndarray, variance: np.ndarray,
+                   references: np.ndarray, ratio: float, floor_px: float) -> dict:
+    """Remove the observations of `uncertain_mask` from their tracks before bundle adjustment;
+    returns what was done for the iteration's statistics."""
+    from . import colmap
+
+    mask, threshold = uncertain_mask(variance, references, ratio, floor_px)
+    removed = colmap.delete_observations(rec, image_id[mask], point2D_idx[mask])
+    return {"sigma_threshold_px": round(threshold, 3), "dropped_observations": int(removed),
+            "of": int(len(mask))}
 
 
 class RefinementError(RuntimeError):
