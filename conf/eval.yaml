@@ -9,6 +9,7 @@ defaults:
   - methods: default       # conf/eval/methods/: named override sets, one table row each
   - _self_
   - optional experiment: null   # conf/experiment/ (e.g. experiment=ablation_quantization)
+  - override hydra/help: eval   # python eval.py --help: conf/hydra/help/eval.yaml
 
 task: sfm                # sfm: the SfM benchmark; tracks: a refiner on real ground-truth tracks and synthetic track bags; perf: timings
 output: outputs/eval/${dataset.name}   # report folder (in a multirun: each job's own folder)

@@ -6,6 +6,7 @@ defaults:
   - logger: tensorboard
   - _self_
   - optional experiment: null
+  - override hydra/help: train   # python train.py --help: conf/hydra/help/train.yaml
 
 seed: 0
 output: outputs/train/${now:%Y-%m-%d_%H-%M-%S}
