@@ -168,37 +168,111 @@ def _auc(gt, k):
 
 
 # ---- 3D view -------------------------------------------------------------------------------------------
+VIEW_PERCENTILES = (1.0, 99.0)  # the bulk of a model: this box of its points, per axis ...
+VIEW_FENCE = 0.5  # ... widened by this x its largest side: points beyond are outliers, drawn on the view's border
+VIEW_PAD = 0.05  # the view: the bounding box of the inliers and the camera centres, padded by this x its largest side
+FRUSTUM_DEPTH = 0.06  # camera frusta: this x the view's largest side
+OUTSIDE_COLOUR = "#ff00ff"
+COLOURINGS = ("colour: image", "colour: track length", "colour: reprojection error")  # the points' menu
+
+
 def scene_figure(models: list[tuple[str, Model]], seed: int = 0) -> dict:
-    """Points in their colours and every registered camera as a frustum, one triple of traces
-    (points, frustums, centres) per model; buttons switch between them (the last one shown). A plain
-    plotly figure dict: per-point colours are too many for plotly's validation to be quick."""
+    """Every model's points and registered cameras (frusta, the image name on hover), buttons to
+    switch between the models (the last one shown) and a menu to colour the points by their image
+    colour, track length or reprojection error. The view is framed on the bulk of the models
+    (`view_box`): a far outlier does not shrink the model to a dot; the points outside the view are
+    drawn on its border, their count in the legend. A plain plotly figure dict: per-point colours are
+    too many for plotly's validation to be quick."""
     rng = np.random.default_rng(seed)
-    data = []
-    for k, (name, model) in enumerate(models):
-        xyz, rgb = _points(model, rng)
-        visible = k == len(models) - 1
-        colours = [f"rgb({r},{g},{b})" for r, g, b in rgb.tolist()]
-        lines, centres, labels = _frustums(model, xyz)
-        data += [
-            {"type": "scatter3d", "mode": "markers", "name": f"{name} points", "visible": visible, "hoverinfo": "skip",
-             "x": _round(xyz[:, 0]), "y": _round(xyz[:, 1]), "z": _round(xyz[:, 2]),
-             "marker": {"size": 2, "color": colours}},
-            {"type": "scatter3d", "mode": "lines", "name": f"{name} cameras", "visible": visible, "hoverinfo": "skip",
-             "x": _round(lines[:, 0]), "y": _round(lines[:, 1]), "z": _round(lines[:, 2]),
-             "line": {"color": "#d62728", "width": 2}},
-            {"type": "scatter3d", "mode": "markers", "name": f"{name} images", "visible": visible, "hoverinfo": "text",
-             "x": _round(centres[:, 0]), "y": _round(centres[:, 1]), "z": _round(centres[:, 2]), "text": labels,
-             "marker": {"size": 3, "color": "#d62728"}},
-        ]
-    buttons = [{"label": name, "method": "update",
-                "args": [{"visible": [j // 3 == k for j in range(3 * len(models))]}]}
+    shown = [(name, model, *_points(model, rng)) for name, model in models]
+    centres = [_centres(model) for _, model, *_ in shown]
+    lo, hi = view_box([xyz for _, _, xyz, *_ in shown], centres)
+    depth = FRUSTUM_DEPTH * float(np.max(hi - lo))
+    data, owner, point_traces, colourings = [], [], [], {c: [] for c in COLOURINGS}
+    for k, (name, model, xyz, rgb, length, error) in enumerate(shown):
+        visible = k == len(shown) - 1
+        outside = np.any((xyz < lo) | (xyz > hi), axis=1)
+        inside = xyz[~outside]
+        lines, line_labels, cams, labels = _frustums(model, depth)
+        point_traces.append(len(data))
+        for c, values in zip(COLOURINGS, _colourings(rgb[~outside], length[~outside], error[~outside])):
+            colourings[c].append(values)
+        data.append({"type": "scatter3d", "mode": "markers", "name": f"{name} points", "visible": visible,
+                     "showlegend": False, "hoverinfo": "skip", "x": _round(inside[:, 0]), "y": _round(inside[:, 1]),
+                     "z": _round(inside[:, 2]), "marker": {"size": 2, **colourings[COLOURINGS[0]][-1]}})
+        data.append({"type": "scatter3d", "mode": "lines", "name": f"{name} cameras", "visible": visible,
+                     "showlegend": False, "hoverinfo": "text", "text": line_labels,
+                     "x": _round(lines[:, 0]), "y": _round(lines[:, 1]), "z": _round(lines[:, 2]),
+                     "line": {"color": "#d62728", "width": 2}})
+        data.append({"type": "scatter3d", "mode": "markers", "name": f"{name} images", "visible": visible,
+                     "showlegend": False, "hoverinfo": "text", "x": _round(cams[:, 0]), "y": _round(cams[:, 1]),
+                     "z": _round(cams[:, 2]), "text": labels, "marker": {"size": 3, "color": "#d62728"}})
+        owner += [k, k, k]
+        if outside.any():  # on the view's border, where they lie beyond it
+            far = xyz[outside]
+            inset = 1e-3 * (hi - lo)  # just inside the view (plotly may clip what lies on its axis ranges' ends)
+            at = np.clip(far, lo + inset, hi - inset)
+            distance = np.linalg.norm(far - (lo + hi) / 2, axis=1)
+            data.append({"type": "scatter3d", "mode": "markers", "visible": visible, "showlegend": True,
+                         "name": f"{len(far)} of {len(xyz)} points outside the view (on its border)",
+                         "hoverinfo": "text", "text": [f"outside the view: {d:.3g} from its centre" for d in distance],
+                         "x": _round(at[:, 0]), "y": _round(at[:, 1]), "z": _round(at[:, 2]),
+                         "marker": {"size": 5, "color": OUTSIDE_COLOUR, "symbol": "diamond"}})
+            owner.append(k)
+    buttons = [{"label": name, "method": "update", "args": [{"visible": [j == k for j in owner]}]}
                for k, (name, _) in enumerate(models)]
-    layout = {"height": 620, "margin": {"l": 0, "r": 0, "t": 30, "b": 0}, "showlegend": False,
-              "scene": {"aspectmode": "data", "xaxis": {"visible": False}, "yaxis": {"visible": False},
-                        "zaxis": {"visible": False}},
+    colour_buttons = [{"label": c, "method": "restyle",
+                       "args": [{f"marker.{key}": [v[key] for v in colourings[c]] for key in colourings[c][0]},
+                                point_traces]}
+                      for c in COLOURINGS] if shown else []
+    extent = np.maximum(hi - lo, 1e-12)
+    axis = {"visible": False}
+    layout = {"height": 620, "margin": {"l": 0, "r": 0, "t": 30, "b": 0}, "showlegend": True,
+              "legend": {"x": 0, "y": 0, "xanchor": "left", "yanchor": "bottom", "bgcolor": "rgba(255,255,255,0.7)"},
+              "scene": {"aspectmode": "manual",
+                        "aspectratio": dict(zip("xyz", (float(e) for e in extent / extent.max()))),
+                        **{f"{a}axis": {**axis, "range": [float(lo[i]), float(hi[i])]} for i, a in enumerate("xyz")}},
               "updatemenus": [{"type": "buttons", "direction": "right", "x": 0, "y": 1.06, "xanchor": "left",
-                               "active": len(models) - 1, "buttons": buttons}]}
+                               "active": len(models) - 1, "buttons": buttons},
+                              {"type": "dropdown", "direction": "down", "x": 0, "y": 0.99, "xanchor": "left",
+                               "yanchor": "top", "active": 0, "buttons": colour_buttons}]}
     return {"data": data, "layout": layout}
+
+
+def view_box(points: list[np.ndarray], centres: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """`(lo, hi)`, the corners of the box the 3D view shows: per model the VIEW_PERCENTILES box of
+    its points, widened by VIEW_FENCE x its largest side (points beyond it are outliers); the
+    bounding box of every model's inliers and camera centres, padded by VIEW_PAD x its largest side.
+    A model without outliers is shown whole."""
+    kept = [c.reshape(-1, 3) for c in centres]
+    for xyz in points:
+        xyz = xyz.reshape(-1, 3)
+        xyz = xyz[np.all(np.isfinite(xyz), axis=1)]
+        if not len(xyz):
+            continue
+        p_lo, p_hi = np.percentile(xyz, VIEW_PERCENTILES, axis=0)
+        fence = VIEW_FENCE * float(np.max(p_hi - p_lo))
+        kept.append(xyz[np.all((xyz >= p_lo - fence) & (xyz <= p_hi + fence), axis=1)])
+    kept = np.concatenate(kept).astype(np.float64) if kept else np.zeros((0, 3))
+    kept = kept[np.all(np.isfinite(kept), axis=1)]
+    if not len(kept):
+        return -np.ones(3), np.ones(3)
+    lo, hi = kept.min(0), kept.max(0)
+    side = float(np.max(hi - lo))
+    side = side if side > 0 else 1.0
+    centre = (lo + hi) / 2
+    half = np.maximum((hi - lo) / 2, 0.01 * side) + VIEW_PAD * side  # a flat model keeps some depth
+    return centre - half, centre + half
+
+
+def _colourings(rgb: np.ndarray, length: np.ndarray, error: np.ndarray) -> list[dict]:
+    """The marker settings of each of COLOURINGS for one trace of points."""
+    def scale(values, title, lo):
+        top = float(np.percentile(values, 95)) if len(values) else 1.0
+        return {"color": [float(f"{v:.3g}") for v in values.tolist()], "colorscale": "Viridis", "showscale": True,
+                "cmin": lo, "cmax": max(top, lo + 1e-6), "colorbar.title.text": title, "colorbar.len": 0.6}
+    return [{"color": [f"#{r:02x}{g:02x}{b:02x}" for r, g, b in rgb.tolist()], "showscale": False},
+            scale(length, "track length", 2.0), scale(error, "reprojection error (px)", 0.0)]
 
 
 def _round(values: np.ndarray) -> list:
@@ -206,34 +280,46 @@ def _round(values: np.ndarray) -> list:
     return [None if not np.isfinite(v) else float(f"{v:.5g}") for v in values.tolist()]
 
 
-def _points(model: Model, rng) -> tuple[np.ndarray, np.ndarray]:
+def _points(model: Model, rng) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Positions, colours, track lengths and reprojection errors (px) of the model's points (at most
+    MAX_POINTS of them, a random subset)."""
     pts = list(model.points3D.values())
     if len(pts) > MAX_POINTS:
         pts = [pts[i] for i in np.sort(rng.choice(len(pts), MAX_POINTS, replace=False))]
     xyz = np.array([p.xyz for p in pts], np.float32).reshape(-1, 3)
     rgb = np.array([p.rgb for p in pts], np.uint8).reshape(-1, 3)
-    return xyz, rgb
+    length = np.array([len(p.track) for p in pts], np.int64)
+    error = np.array([p.error for p in pts], np.float32)
+    return xyz, rgb, length, error
 
 
-def _frustums(model: Model, xyz: np.ndarray):
-    images = [im for im in model.images.values() if im.cam_from_world is not None]
-    centres = np.array([im.cam_from_world.center for im in images]).reshape(-1, 3)
-    spread = np.median(np.linalg.norm(centres - np.median(centres, 0), axis=1)) if len(centres) > 1 else 0.0
-    if not spread > 0:
-        spread = float(np.median(np.linalg.norm(xyz - np.median(xyz, 0), axis=1))) if len(xyz) else 1.0
-    depth = 0.15 * spread
-    segs = []
+def _registered(model: Model) -> list:
+    return [im for im in model.images.values() if im.cam_from_world is not None]
+
+
+def _centres(model: Model) -> np.ndarray:
+    return np.array([im.cam_from_world.center for im in _registered(model)], np.float64).reshape(-1, 3)
+
+
+def _frustums(model: Model, depth: float):
+    """Each registered camera as a frustum `depth` deep: the line vertices (NaN rows break the
+    lines) with the image name of each, the camera centres and their image names."""
+    images = _registered(model)
+    segs, names = [], []
     for im in images:
         cam = model.cameras[im.camera_id]
         corners = np.array([[0, 0], [cam.width, 0], [cam.width, cam.height], [0, cam.height]], float) - 0.5
         rays = np.c_[corners, np.ones(4)] @ np.linalg.inv(cam.K()).T
         world = (rays * depth - im.cam_from_world.t) @ im.cam_from_world.R  # R^T (X - t)
         c = im.cam_from_world.center
+        vertices = []
         for w in world:
-            segs += [c, w, [np.nan] * 3]
-        segs += [*world, world[0], [np.nan] * 3]
+            vertices += [c, w, [np.nan] * 3]
+        vertices += [*world, world[0], [np.nan] * 3]
+        segs += vertices
+        names += [im.name] * len(vertices)
     lines = np.array(segs, np.float32).reshape(-1, 3)
-    return lines, centres.astype(np.float32), [im.name for im in images]
+    return lines, names, _centres(model).astype(np.float32), [im.name for im in images]
 
 
 # ---- example tracks ------------------------------------------------------------------------------------
