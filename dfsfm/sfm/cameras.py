@@ -134,7 +134,7 @@ class PrincipalPointSettings:
     mode: str  # one of PRINCIPAL_POINT_MODES
     min_shift: float = 0.015
     min_shift_px: float = 4.0
-    min_significance: float = 3.0
+    min_significance: float = 10.0
     max_shift: float = 0.1
 
     @classmethod
@@ -144,7 +144,7 @@ class PrincipalPointSettings:
         values = {"principal_point": camera.get("principal_point", "fixed"),
                   "principal_point_min_shift": camera.get("principal_point_min_shift", 0.015),
                   "principal_point_min_shift_px": camera.get("principal_point_min_shift_px", 4.0),
-                  "principal_point_min_significance": camera.get("principal_point_min_significance", 3.0),
+                  "principal_point_min_significance": camera.get("principal_point_min_significance", 10.0),
                   "principal_point_max_shift": camera.get("principal_point_max_shift", 0.1)}
         require(values["principal_point"], "camera.principal_point", lambda v: v in PRINCIPAL_POINT_MODES,
                 f"one of {', '.join(PRINCIPAL_POINT_MODES)}", number=False)
