@@ -63,7 +63,7 @@ verification:
   max_num_trials: 10000 # RANSAC samples per model at most (COLMAP's); pairs that do not overlap cost all of them
   shared_focal: true    # pairs of one camera also solve for its shared focal length (COLMAP's); false: as two
                         # cameras, ~5x faster verification on pairs that do not overlap, but far worse models on
-                        # real photos (entry_p10 AUC@5 93.5 -> 1.2; README, Performance)
+                        # real photos (entry_p10 AUC@5 93.5 -> 1.2; docs/performance.md)
   weak_pair_min_inlier_ratio: 0.6  # a pair below this ratio is dropped unless it is among the keep_top_k pairs with
   keep_top_k: 5                    # most inliers of both its images (0 ratio: keep all); wrong semi-dense matches
                                    # of views that do not overlap, or of a symmetric object's far side, fit F at 30-50 %

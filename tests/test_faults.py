@@ -1,5 +1,5 @@
 """Faults and bad inputs: every killed run resumes and ends with the model an uninterrupted run
-builds; nothing is silently dropped; a file from a user never runs code (README, "Faults")."""
+builds; nothing is silently dropped; a file from a user never runs code (docs/faults.md)."""
 
 import json
 import logging

@@ -1,5 +1,5 @@
 """One direction of imports: a module of `dfsfm` imports only from its own layer and the layers below
-(README, "Layout"). Read from the source with `ast`, imports inside functions included."""
+(docs/design.md, "Layout"). Read from the source with `ast`, imports inside functions included."""
 
 import ast
 from pathlib import Path

@@ -16,7 +16,7 @@ model:
     fusion: linear
     dim: 128
     patch: 15
-    search: 1             # no reference-location search (see the README's track benchmark)
+    search: 1             # no reference-location search (see docs/refiner.md, the refiner on real tracks)
     temperature: 0.02
     readout_radius: 2
     pos_scale: 0.0

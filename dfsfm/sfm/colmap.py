@@ -193,7 +193,7 @@ def verify_matches(db_path: str | Path, pairs: list[tuple[str, str]], ransac_max
     COLMAP then skips the solve for the shared camera's focal length that it runs on such pairs
     (about 5x the cost of the fundamental / homography estimates, most of it spent on pairs that do
     not overlap); the inliers differ, and on real photos with a guessed focal length the models
-    get much worse (README, *Performance*).
+    get much worse (docs/performance.md).
     """
     opts = two_view_options(ransac_max_error, min_num_inliers, min_inlier_ratio, seed, max_num_trials)
     with pycolmap.Database.open(str(db_path)) as db:

@@ -105,7 +105,7 @@ def pixel_threshold(value, r: float, option: str) -> float:
     Snapping to an `r`-pixel grid moves a point by up to r/2 along each axis, so `auto` is r/2
     (4 px for the default r = 8), or COLMAP's 4 px for unquantized keypoints (r = 0). Measured on
     the three development scenes (temple, mobilebrick, lund door): for r = 8, 4 px beat 2, 6 and
-    8 px; for r = 4, 2 px beat 3 and 4 px (README, "Coarse stage on real photos").
+    8 px; for r = 4, 2 px beat 3 and 4 px (docs/coarse-stage.md).
     """
     if value == "auto":
         return float(r) / 2 if r > 0 else RAW_KEYPOINT_THRESHOLD_PX
