@@ -96,8 +96,9 @@ refine:                 # iterative refinement: multi-view track refinement + bu
   ba_ta_rounds: 5       # bundle adjustment / topology adjustment alternations per iteration
   max_error: 3.0        # epsilon (px): topology adjustment's complete / merge / filter threshold
   min_tri_angle: 1.5    # degrees: points seen under a smaller angle are filtered
-  max_sigma_ratio: 0    # > 0: a refined observation whose heatmap sigma exceeds this x the iteration's median (and
-                        # max_error) leaves its track before bundle adjustment (uncertainty.h5 keeps it); 0: off
+  max_sigma_ratio: 2.0  # a refined observation whose heatmap sigma exceeds this x the iteration's median (and
+                        # max_error) leaves its track before bundle adjustment (uncertainty.h5 keeps it); 0: off.
+                        # Development scenes' mean AUC@1/3/5 56.4/85.0/90.9 (off) -> 57.8/85.4/91.2 (docs/hard-scenes.md)
   ba_max_iterations: 100
   ba_function_tolerance: 1.0e-6  # BA stops when an iteration lowers the cost by less than this fraction (0: COLMAP's, all ba_max_iterations)
   max_edge: 1024        # refiner features at most this many pixels on the longest side (0: full size)

@@ -60,6 +60,14 @@ def test_evaluate_tiny_synthetic(tiny):
     obs = [it["observations"] for it in row["per_iteration"]]
     assert all(o["queries"] > 0 and 0 <= o["wrong"] <= 1 for o in obs)
     assert obs[-1]["median_px"] < obs[0]["median_px"]  # refinement brings tracks closer to the truth
+    # the refiner's uncertainty against the true errors: per iteration, by sigma quantile; the
+    # observations it is least sure of are the worst placed
+    unc = row["uncertainty"]
+    assert [u["iteration"] for u in unc] == [0, 1]
+    bins = unc[0]["bins"]
+    assert [b["quantiles"][0] for b in bins] == [0.0, 0.5, 0.75, 0.9, 0.95]
+    assert sum(b["observations"] for b in bins) == unc[0]["observations"] > 0
+    assert bins[-1]["median_error_px"] > bins[0]["median_error_px"]
     report = base / "report"
     scene = json.loads((report / "scenes" / "dfsfm" / "textured.json").read_text())
     assert scene["auc"] == auc and scene["run_dir"] == row["run_dir"]
@@ -68,6 +76,7 @@ def test_evaluate_tiny_synthetic(tiny):
     assert "per refinement iteration" in md and "| dfsfm | 2 |" in md
     assert "tracks against true depth" in md and "| textured | dfsfm | 2 |" in md
     assert "triangulated with the true cameras" in md
+    assert "refiner's uncertainty against the true error" in md and "| textured | dfsfm | 0 | 95-100 % |" in md
     assert (report / "auc_vs_iteration.png").stat().st_size > 1000
     rows = list(csv.reader((report / "per_scene.csv").open()))
     assert rows[0][:3] == ["method", "scene", "bag"] and len(rows) == 2

@@ -534,7 +534,7 @@ def test_refinement_drops_what_the_refiner_cannot_place(scene, coarse, tmp_path)
     u = read_uncertainty(tmp_path / "sigma" / "uncertainty.h5")[0]
     high = u["sigma_px"] > h["uncertain"]["sigma_threshold_px"]
     assert high.sum() == h["uncertain"]["dropped_observations"]
-    off = refine_existing(scene, coarse, tmp_path / "all", **{"refine.iterations": 1})
+    off = refine_existing(scene, coarse, tmp_path / "all", **{"refine.iterations": 1, "refine.max_sigma_ratio": 0})
     assert "uncertain" not in off["refinement"][0]
     u_off = read_uncertainty(tmp_path / "all" / "uncertainty.h5")[0]
     high_off = u_off["sigma_px"] > h["uncertain"]["sigma_threshold_px"]

@@ -193,6 +193,10 @@ def unit_metrics(unit: EvalUnit, result: RunResult, auc_thresholds, gt_cache: di
             depths = read_depths(unit.depths) if unit.depths is not None else None
             for it, folder in zip(iters, folders[:-1] + [final]):
                 it.update(model_track_checks(result.run_dir / folder, unit.gt_poses, unit.intrinsics, depths))
+            if depths is not None:  # the refiner's uncertainty against the true error of its observations
+                from .observations import uncertainty_checks
+
+                out["uncertainty"] = uncertainty_checks(result.run_dir, unit.gt_poses, unit.intrinsics, depths)
     out["per_iteration"] = iters
     stages = (result.summary or {}).get("stages", {})
     out["seconds"] = {k: float(v["seconds"]) for k, v in stages.items()}

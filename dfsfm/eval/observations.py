@@ -153,5 +153,73 @@ def model_track_checks(model_dir: str | Path, poses: dict, intrinsics: dict,
     return out
 
 
-__all__ = ["WRONG_PX", "model_track_checks", "observation_errors", "observation_ground_truth", "observation_stats",
+SIGMA_QUANTILES = (0.0, 0.5, 0.75, 0.9, 0.95, 1.0)
+
+
+def uncertainty_checks(run_dir: str | Path, poses: dict, intrinsics: dict, depths: dict[str, np.ndarray],
+                       quantiles=SIGMA_QUANTILES) -> list[dict]:
+    """The refiner's uncertainty (`<run_dir>/uncertainty.h5`) against the true error of each refined
+    query observation: per iteration, the queries binned by their sigma's `quantiles`, with the
+    median true error and the shares beyond 2 and 5 px in each bin. The truth of a query is the
+    projection of its track reference's true 3D point (the reference's location lifted through its
+    true depth). [] without the file."""
+    from ..data.colmap_model import from_colmap_xy
+    from ..geometry import Camera
+    from ..sfm import colmap
+    from ..sfm.uncertainty import FILE, read_uncertainty
+
+    path = Path(run_dir) / FILE
+    if not path.is_file():
+        return []
+    rec = colmap.read_reconstruction(Path(run_dir) / "coarse")  # image ids are kept through the iterations
+    names = {int(i): rec.images[i].name for i in rec.images}
+    cams = {n: Camera.from_K(intrinsics[n], *depths[n].shape[::-1]) for n in names.values() if n in depths}
+    out = []
+    for it, u in sorted(read_uncertainty(path).items()):
+        xy = from_colmap_xy(np.asarray(u["xy"], np.float64))
+        ref, pid, iid, sigma = u["reference"], u["point3D_id"], u["image_id"], np.asarray(u["sigma_px"], np.float64)
+        ref_of = {}
+        for k in np.flatnonzero(ref):
+            ref_of.setdefault(int(pid[k]), int(k))
+        err = np.full(len(xy), np.nan)
+        queries = np.flatnonzero(~ref & np.isfinite(sigma))
+        r = np.array([ref_of.get(int(pid[k]), -1) for k in queries], int)
+        queries, r = queries[r >= 0], r[r >= 0]
+        world = np.full((len(xy), 3), np.nan)
+        for image in np.unique(iid[r]):
+            n = names.get(int(image))
+            if n not in cams:
+                continue
+            sel = np.unique(r[iid[r] == image])
+            z, smooth = _depth_and_smooth(depths[n], xy[sel])
+            pts = poses[n].inv().transform(cams[n].unproject(xy[sel], np.where(smooth, z, 1.0)))
+            world[sel] = np.where(smooth[:, None], pts, np.nan)
+        for image in np.unique(iid[queries]):
+            n = names.get(int(image))
+            if n not in cams:
+                continue
+            sel = queries[iid[queries] == image]
+            X = world[np.array([ref_of[int(pid[k])] for k in sel], int)]
+            uv, front = cams[n].project(poses[n].transform(np.nan_to_num(X)))
+            err[sel] = np.where(np.isfinite(X).all(1) & front, np.linalg.norm(uv - xy[sel], axis=1), np.nan)
+        ok = np.isfinite(err) & np.isfinite(sigma)
+        if not ok.any():
+            continue
+        edges = np.quantile(sigma[ok], quantiles)
+        bins = []
+        for a, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+            sel = ok & (sigma >= lo) & ((sigma < hi) if a < len(edges) - 2 else (sigma <= hi))
+            e = err[sel]
+            bins.append({"quantiles": [quantiles[a], quantiles[a + 1]], "sigma_px": [round(float(lo), 3), round(float(hi), 3)],
+                         "observations": int(sel.sum()),
+                         "median_error_px": round(float(np.median(e)), 3) if len(e) else None,
+                         "over_2px": round(float(np.mean(e > 2)), 4) if len(e) else None,
+                         "over_5px": round(float(np.mean(e > 5)), 4) if len(e) else None})
+        out.append({"iteration": int(it), "observations": int(ok.sum()),
+                    "median_error_px": round(float(np.median(err[ok])), 3),
+                    "median_sigma_px": round(float(np.median(sigma[ok])), 3), "bins": bins})
+    return out
+
+
+__all__ = ["SIGMA_QUANTILES", "WRONG_PX", "uncertainty_checks", "model_track_checks", "observation_errors", "observation_ground_truth", "observation_stats",
            "read_depths", "reprojection_stats", "true_camera_reprojection"]

@@ -110,9 +110,7 @@ def observation_table(results: dict) -> list[list[str]]:
     rows = [["scene", "method", "iteration", "queries", f"wrong (> {WRONG_PX:g} px)", "median px (right ones)",
              "<1px", "<2px"]]
 
-    def pct(v):
-        return "-" if v is None else f"{100 * v:.1f}%"
-
+    pct = _pct_share
     for r in units_in_order(results):
         for it in r.get("per_iteration", []):
             o = it.get("observations")
@@ -136,6 +134,27 @@ def reprojection_table(results: dict) -> list[list[str]]:
             rows.append([r["id"], r["method"], str(it["iteration"]), str(o["observations"]),
                          f"{o['median_px']:.3f}", f"{100 * o['within_0.5px']:.1f}%", f"{100 * o['within_1px']:.1f}%"])
     return rows if len(rows) > 1 else []
+
+
+def uncertainty_table(results: dict) -> list[list[str]]:
+    """Per run and refinement iteration, the refiner's uncertainty against the true error of its
+    query observations, by sigma quantile (`dfsfm.eval.observations.uncertainty_checks`; empty
+    without depth maps or uncertainty files)."""
+    rows = [["scene", "method", "iteration", "sigma quantiles", "sigma px", "queries", "median error px",
+             "> 2 px", "> 5 px"]]
+    for r in units_in_order(results):
+        for it in r.get("uncertainty") or []:
+            for b in it["bins"]:
+                rows.append([r["id"], r["method"], str(it["iteration"]),
+                             f"{100 * b['quantiles'][0]:.0f}-{100 * b['quantiles'][1]:.0f} %",
+                             f"{b['sigma_px'][0]:.2f}-{b['sigma_px'][1]:.2f}", str(b["observations"]),
+                             "-" if b["median_error_px"] is None else f"{b['median_error_px']:.2f}",
+                             _pct_share(b["over_2px"]), _pct_share(b["over_5px"])])
+    return rows if len(rows) > 1 else []
+
+
+def _pct_share(v) -> str:
+    return "-" if v is None else f"{100 * v:.1f}%"
 
 
 def units_in_order(results: dict) -> list[dict]:
@@ -288,6 +307,10 @@ def write_report(results: dict, folder: Path, plots: bool = True, html: bool = T
     if obs:
         md += ("\n## the models' tracks against true depth (query observations vs the reference's true "
                "correspondence)\n\n" + markdown(obs) + "\n")
+    unc = uncertainty_table(results)
+    if unc:
+        md += ("\n## the refiner's uncertainty against the true error of its query observations (by sigma "
+               "quantile)\n\n" + markdown(unc) + "\n")
     for name, text in (("summary.md", md), ("summary.csv", _csv(summ)), ("per_scene.csv", per_unit_csv(results))):
         atomic_write_text(folder / name, text)
         files[name] = str(folder / name)

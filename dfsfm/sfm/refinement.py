@@ -398,7 +398,7 @@ class RefineSettings:
     feature_memory_mb: int
     precision: str = "auto"
     ba_function_tolerance: float = 1e-6
-    max_sigma_ratio: float = 0.0  # 0: keep every refined observation, whatever its uncertainty
+    max_sigma_ratio: float = 2.0  # 0: keep every refined observation, whatever its uncertainty
 
     @classmethod
     def from_config(cls, r) -> "RefineSettings":
@@ -417,14 +417,14 @@ class RefineSettings:
         need("precision", lambda v: v in PRECISIONS, f"one of {', '.join(PRECISIONS)}")
         need("ba_function_tolerance", lambda v: isinstance(v, (int, float)) and v >= 0,
              "a number >= 0 (0: always ba_max_iterations)")
-        require(r.get("max_sigma_ratio", 0.0), "refine.max_sigma_ratio",
+        require(r.get("max_sigma_ratio", 2.0), "refine.max_sigma_ratio",
                 lambda v: isinstance(v, (int, float)) and (v == 0 or v >= 1),
                 "0 (off) or a ratio >= 1 to the median uncertainty")
         return cls(int(r.iterations), refiner_kind(r.refiner), int(r.max_views), str(r.reference), int(r.ba_ta_rounds),
                    bool(r.topology), float(r.max_error), float(r.min_tri_angle), int(r.ba_max_iterations),
                    resolve_device(str(r.device)), int(r.max_edge), int(r.chunk_observations), int(r.batch_tracks),
                    int(r.feature_memory_mb), str(r.precision), float(r.ba_function_tolerance),
-                   float(r.get("max_sigma_ratio", 0.0)))
+                   float(r.get("max_sigma_ratio", 2.0)))
 
 
 def load_configured_refiner(r):
