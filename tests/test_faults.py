@@ -245,9 +245,14 @@ def test_a_degenerate_model_is_rejected(scene, reference, tmp_path, monkeypatch)
     monkeypatch.setattr(colmap, "map_incremental", few_points)
     shutil.copytree(reference[1] / "cache", tmp_path / "o" / "cache")
     with pytest.raises(SfMError, match="rejected as degenerate: 5 images on 4 points"):
-        run_sfm(config(scene, tmp_path / "o", **{"mapping.attempts": 2}), progress=False)
+        run_sfm(config(scene, tmp_path / "o", **{"mapping.attempts": 2, "mapping.fallback": "none"}), progress=False)
     summary = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert len(summary["rejected_models"]) == 2 and "error" in summary
+    # with the global mapper as the fallback (the default), its model of the same pairs is kept instead
+    shutil.copytree(reference[1] / "cache", tmp_path / "g" / "cache")
+    summary = run_sfm(config(scene, tmp_path / "g", **{"mapping.attempts": 2, "refine.iterations": 0}), progress=False)
+    assert summary["mapping_fallback"]["kept"] and summary["coarse"]["registered_images"] == 5
+    assert len(summary["rejected_models"]) == 2
 
 
 def test_a_failing_pair_is_left_out_not_the_run(scene, reference, tmp_path, monkeypatch, caplog):
