@@ -23,8 +23,8 @@ $(STAMP): requirements.txt requirements-dev.txt pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) sfm.py output=$(DEMO_OUT)
-	$(PY) eval.py
+	$(PY) sfm.py output=$(DEMO_OUT) num_threads=1
+	$(PY) eval.py num_threads=1
 
 test: $(STAMP)
 	$(PY) -m pytest -q
