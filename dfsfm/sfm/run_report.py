@@ -171,6 +171,7 @@ def _auc(gt, k):
 VIEW_PERCENTILES = (1.0, 99.0)  # the bulk of a model: this box of its points, per axis ...
 VIEW_FENCE = 0.5  # ... widened by this x its largest side: points beyond are outliers, drawn on the view's border
 VIEW_PAD = 0.05  # the view: the bounding box of the inliers and the camera centres, padded by this x its largest side
+VIEW_EYE = (0.8, 0.8, 0.65)  # the initial viewpoint, in units of the view box: the box fills the frame
 FRUSTUM_DEPTH = 0.06  # camera frusta: this x the view's largest side
 OUTSIDE_COLOUR = "#ff00ff"
 COLOURINGS = ("colour: image", "colour: track length", "colour: reprojection error")  # the points' menu
@@ -231,6 +232,7 @@ def scene_figure(models: list[tuple[str, Model]], seed: int = 0) -> dict:
               "legend": {"x": 0, "y": 0, "xanchor": "left", "yanchor": "bottom", "bgcolor": "rgba(255,255,255,0.7)"},
               "scene": {"aspectmode": "manual",
                         "aspectratio": dict(zip("xyz", (float(e) for e in extent / extent.max()))),
+                        "camera": {"eye": dict(zip("xyz", VIEW_EYE))},  # nearer than plotly's 1.25 each
                         **{f"{a}axis": {**axis, "range": [float(lo[i]), float(hi[i])]} for i, a in enumerate("xyz")}},
               "updatemenus": [{"type": "buttons", "direction": "right", "x": 0, "y": 1.06, "xanchor": "left",
                                "active": len(models) - 1, "buttons": buttons},
