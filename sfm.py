@@ -7,7 +7,7 @@ import hydra
 from omegaconf import DictConfig
 
 from dfsfm.sfm.pipeline import SfMError, run_sfm
-from dfsfm.sfm.report import print_summary
+from dfsfm.sfm.console import print_summary
 
 log = logging.getLogger("dfsfm")
 

@@ -66,7 +66,7 @@ def test_every_subpackage_is_in_a_layer():
 
 @pytest.mark.parametrize("source, module, bad", [
     ("from ..sfm.colmap import read_model", "dfsfm.data.megadepth", ["sfm"]),
-    ("def f():\n    from ..eval.poses import pose_auc", "dfsfm.sfm.report", ["eval"]),
+    ("def f():\n    from ..eval.poses import pose_auc", "dfsfm.sfm.console", ["eval"]),
     ("from .. import sfm", "dfsfm.models.module", ["sfm"]),
     ("import dfsfm.eval.benchmark", "dfsfm.geometry.pose", ["eval"]),
     ("from . import colmap", "dfsfm.sfm.matchers.base", []),  # dfsfm.sfm.matchers.colmap: same layer

@@ -312,7 +312,7 @@ def test_bundle_adjustment_can_hold_the_radial_distortion(coarse):
 
 
 def test_refinement_holds_the_distortion_it_is_told_to(scene, coarse, random_ckpt, tmp_path, capsys):
-    from dfsfm.sfm.report import print_summary
+    from dfsfm.sfm.console import print_summary
 
     _, cdir = coarse
     summary = refine_existing(scene, coarse, tmp_path / "held", **{

@@ -17,7 +17,7 @@ from dfsfm.geometry.pose_errors import pairwise_pose_errors
 from dfsfm.sfm import colmap
 from dfsfm.data.colmap_model import read_model
 from dfsfm.sfm.pipeline import SfMError, pixel_threshold, run_sfm
-from dfsfm.sfm.report import print_summary
+from dfsfm.sfm.console import print_summary
 
 ROOT = Path(__file__).resolve().parents[1]
 

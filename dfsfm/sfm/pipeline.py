@@ -465,7 +465,7 @@ def set_aside_previous(out: Path, keep=()) -> Path | None:
 def _run_sfm(cfg: DictConfig, out: Path, known_poses: bool, progress: bool) -> dict:
     from . import colmap
     from .refinement import FeatureMemo, RefinementError, RefineSettings, load_configured_refiner, run_refinement
-    from .report import gt_comparison
+    from .console import gt_comparison
 
     stages = StageLog()
     summary: dict = {"output": str(out)}
