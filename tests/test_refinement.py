@@ -513,11 +513,12 @@ def test_model_tracks_against_the_true_cameras(scene, coarse):
 def test_uncertain_observations_are_those_far_above_the_median_sigma():
     from dfsfm.sfm.refinement import uncertain_mask
 
-    sigma = np.array([0.0, 1.0, 1.0, 1.2, 0.8, 5.0, 0.0, 9.0, 2.0])  # references at 0 and 6
-    mask, threshold = uncertain_mask(sigma ** 2, np.array([0, 6]), ratio=2.0, floor_px=2.0)
+    sigma = np.array([0.0, 1.0, 1.0, 1.2, 0.8, 5.0, 0.0, 9.0, 2.0])
+    reference = np.isin(np.arange(9), [0, 6])  # references at 0 and 6
+    mask, threshold = uncertain_mask(sigma ** 2, reference, ratio=2.0, floor_px=2.0)
     assert threshold == pytest.approx(2.0 * np.median([1.0, 1.0, 1.2, 0.8, 5.0, 9.0, 2.0]))
     assert mask.tolist() == [False, False, False, False, False, True, False, True, False]
-    mask, threshold = uncertain_mask(sigma ** 2, np.array([0, 6]), ratio=2.0, floor_px=6.0)
+    mask, threshold = uncertain_mask(sigma ** 2, reference, ratio=2.0, floor_px=6.0)
     assert threshold == 6.0 and mask.tolist() == [False] * 7 + [True, False]  # the floor wins
 
 

@@ -43,6 +43,42 @@ def _depth_and_smooth(depth: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np
     return z, smooth
 
 
+def _by_image(image_id: np.ndarray, names: dict, cams: dict):
+    """(image name, indices of `image_id` in that image) for every image with a camera in `cams`."""
+    for iid in np.unique(image_id):
+        n = names.get(int(iid))
+        if n in cams:
+            yield n, np.flatnonzero(image_id == iid)
+
+
+def _true_points(image_id: np.ndarray, xy: np.ndarray, names: dict, cams: dict, poses: dict,
+                 depths: dict) -> np.ndarray:
+    """World points `(N, 3)` of observations `xy` of images `image_id` (COLMAP ids, `names` their
+    image names) lifted through their image's true depth; NaN where the depth is not smooth there
+    or the image has no camera in `cams`."""
+    world = np.full((len(xy), 3), np.nan)
+    for n, sel in _by_image(image_id, names, cams):
+        z, smooth = _depth_and_smooth(depths[n], xy[sel])
+        pts = poses[n].inv().transform(cams[n].unproject(xy[sel], np.where(smooth, z, 1.0)))
+        world[sel] = np.where(smooth[:, None], pts, np.nan)
+    return world
+
+
+def _true_projections(image_id: np.ndarray, world: np.ndarray, names: dict, cams: dict, poses: dict,
+                      depths: dict) -> np.ndarray:
+    """The projections `(N, 2)` of points `world` into the images `image_id`; NaN where the point is
+    unknown, behind the camera or hidden there (its depth disagrees with the true depth map)."""
+    uv_all = np.full((len(world), 2), np.nan)
+    for n, sel in _by_image(image_id, names, cams):
+        pc = poses[n].transform(np.nan_to_num(world[sel]))
+        uv, front = cams[n].project(pc)
+        z = _depth_and_smooth(depths[n], np.nan_to_num(uv))[0]
+        seen = (np.isfinite(world[sel]).all(1) & front & (z > 0)
+                & (np.abs(z - pc[:, 2]) < _VISIBLE_TOLERANCE * pc[:, 2]))
+        uv_all[sel] = np.where(seen[:, None], uv, np.nan)
+    return uv_all
+
+
 def observation_ground_truth(rec, poses: dict, intrinsics: dict, depths: dict[str, np.ndarray]):
     """`(observations, gt)`: `dfsfm.sfm.colmap.track_observations(rec)` of reconstruction `rec`
     (pycolmap) and the true location `(N, 2)` of each query observation (the projection of its
@@ -61,23 +97,8 @@ def observation_ground_truth(rec, poses: dict, intrinsics: dict, depths: dict[st
     track = np.repeat(np.arange(len(refs)), np.diff(starts))
     names = {int(i): rec.images[i].name for i in rec.images}
     cams = {n: Camera.from_K(intrinsics[n], *depths[n].shape[::-1]) for n in names.values()}
-    world = np.full((len(refs), 3), np.nan)
-    for iid in np.unique(obs.image_id[refs]):
-        n = names[int(iid)]
-        sel = np.flatnonzero(obs.image_id[refs] == iid)
-        xy = obs.xy[refs[sel]]
-        z, smooth = _depth_and_smooth(depths[n], xy)
-        pts = poses[n].inv().transform(cams[n].unproject(xy, np.where(smooth, z, 1.0)))
-        world[sel] = np.where(smooth[:, None], pts, np.nan)
-    for iid in np.unique(obs.image_id):
-        n = names[int(iid)]
-        sel = np.flatnonzero(obs.image_id == iid)
-        pc = poses[n].transform(np.nan_to_num(world[track[sel]]))
-        uv, front = cams[n].project(pc)
-        z = _depth_and_smooth(depths[n], np.nan_to_num(uv))[0]
-        seen = (np.isfinite(world[track[sel]]).all(1) & front & (z > 0)
-                & (np.abs(z - pc[:, 2]) < _VISIBLE_TOLERANCE * pc[:, 2]))
-        gt[sel] = np.where(seen[:, None], uv, np.nan)
+    world = _true_points(obs.image_id[refs], obs.xy[refs], names, cams, poses, depths)
+    gt = _true_projections(obs.image_id, world[track], names, cams, poses, depths)
     gt[refs] = np.nan
     return obs, gt
 
@@ -162,7 +183,7 @@ def uncertainty_checks(run_dir: str | Path, poses: dict, intrinsics: dict, depth
     query observation: per iteration, the queries binned by their sigma's `quantiles`, with the
     median true error and the shares beyond 2 and 5 px in each bin. The truth of a query is the
     projection of its track reference's true 3D point (the reference's location lifted through its
-    true depth). [] without the file."""
+    true depth), as in `observation_ground_truth`. [] without the file."""
     from ..data.colmap_model import from_colmap_xy
     from ..geometry import Camera
     from ..sfm import colmap
@@ -181,27 +202,14 @@ def uncertainty_checks(run_dir: str | Path, poses: dict, intrinsics: dict, depth
         ref_of = {}
         for k in np.flatnonzero(ref):
             ref_of.setdefault(int(pid[k]), int(k))
-        err = np.full(len(xy), np.nan)
         queries = np.flatnonzero(~ref & np.isfinite(sigma))
         r = np.array([ref_of.get(int(pid[k]), -1) for k in queries], int)
         queries, r = queries[r >= 0], r[r >= 0]
-        world = np.full((len(xy), 3), np.nan)
-        for image in np.unique(iid[r]):
-            n = names.get(int(image))
-            if n not in cams:
-                continue
-            sel = np.unique(r[iid[r] == image])
-            z, smooth = _depth_and_smooth(depths[n], xy[sel])
-            pts = poses[n].inv().transform(cams[n].unproject(xy[sel], np.where(smooth, z, 1.0)))
-            world[sel] = np.where(smooth[:, None], pts, np.nan)
-        for image in np.unique(iid[queries]):
-            n = names.get(int(image))
-            if n not in cams:
-                continue
-            sel = queries[iid[queries] == image]
-            X = world[np.array([ref_of[int(pid[k])] for k in sel], int)]
-            uv, front = cams[n].project(poses[n].transform(np.nan_to_num(X)))
-            err[sel] = np.where(np.isfinite(X).all(1) & front, np.linalg.norm(uv - xy[sel], axis=1), np.nan)
+        refs, track = np.unique(r, return_inverse=True)  # each reference lifted once
+        world = _true_points(iid[refs], xy[refs], names, cams, poses, depths)
+        err = np.full(len(xy), np.nan)
+        truth = _true_projections(iid[queries], world[track], names, cams, poses, depths)
+        err[queries] = np.linalg.norm(truth - xy[queries], axis=1)
         ok = np.isfinite(err) & np.isfinite(sigma)
         if not ok.any():
             continue

@@ -110,15 +110,14 @@ def observation_table(results: dict) -> list[list[str]]:
     rows = [["scene", "method", "iteration", "queries", f"wrong (> {WRONG_PX:g} px)", "median px (right ones)",
              "<1px", "<2px"]]
 
-    pct = _pct_share
     for r in units_in_order(results):
         for it in r.get("per_iteration", []):
             o = it.get("observations")
             if o is None:
                 continue
             med = "-" if o["median_px"] is None else f"{o['median_px']:.2f}"
-            rows.append([r["id"], r["method"], str(it["iteration"]), str(o["queries"]), pct(o["wrong"]), med,
-                         pct(o["within_1px"]), pct(o["within_2px"])])
+            rows.append([r["id"], r["method"], str(it["iteration"]), str(o["queries"]), _pct_share(o["wrong"]), med,
+                         _pct_share(o["within_1px"]), _pct_share(o["within_2px"])])
     return rows if len(rows) > 1 else []
 
 

@@ -361,14 +361,7 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
                     models = _global_fallback(cfg, db_path, images, models_dir, models, rejected,
                                               distortion["mapping"]["refined"], summary)
             elif cfg.mapping.mapper == "global":
-                try:
-                    models = colmap.map_global(db_path, images.image_dir, models_dir, cfg.num_threads,
-                                               cfg.seed, cfg.mapping.min_num_matches,
-                                               refine_distortion=distortion["mapping"]["refined"])
-                except RuntimeError as e:
-                    log.warning("global mapping failed: %s", error_line(e))
-                    models = {}
-                models = _without_degenerate(models, rejected)
+                models = _global_models(cfg, db_path, images, models_dir, distortion["mapping"]["refined"], rejected)
             else:  # known_poses: triangulate the verified matches with the scene's poses held fixed
                 rec = colmap.reconstruction_from_poses(
                     {cid: cam for cid, (cam, _) in cameras.items()},
@@ -666,6 +659,21 @@ def _without_degenerate(models: dict, rejected: list[str]) -> dict:
     return kept
 
 
+def _global_models(cfg: DictConfig, db_path: Path, images: ImageSet, out_dir: Path, refine_distortion: bool,
+                   rejected: list[str], what: str = "") -> dict:
+    """The global mapper's models of the database's verified pairs, degenerate ones left out
+    (described in `rejected`); {} where pycolmap fails on the data (logged)."""
+    from . import colmap
+
+    try:
+        found = colmap.map_global(db_path, images.image_dir, out_dir, cfg.num_threads, cfg.seed,
+                                  cfg.mapping.min_num_matches, refine_distortion=refine_distortion)
+    except RuntimeError as e:
+        log.warning("global mapping%s failed: %s", what, error_line(e))
+        found = {}
+    return _without_degenerate(found, rejected)
+
+
 def _global_fallback(cfg: DictConfig, db_path: Path, images: ImageSet, models_dir: Path, models: dict,
                      rejected: list[str], refine_distortion: bool, summary: dict) -> dict:
     """The incremental mapper left images out (texture-poor rings break into pieces whose tracks
@@ -674,17 +682,10 @@ def _global_fallback(cfg: DictConfig, db_path: Path, images: ImageSet, models_di
     geometry explains at least `checks.min_explained_pairs` of the verified pairs of its images (a
     model built on a symmetric object's wrong pairs explains few). Records the comparison in
     `summary["mapping_fallback"]`."""
-    from . import colmap
     from .evidence import CheckSettings, verified_pair_agreement
 
     checks = CheckSettings.from_config(cfg.get("checks"))
-    try:
-        found = colmap.map_global(db_path, images.image_dir, models_dir / "global", cfg.num_threads, cfg.seed,
-                                  cfg.mapping.min_num_matches, refine_distortion=refine_distortion)
-    except RuntimeError as e:
-        log.warning("global mapping (fallback) failed: %s", error_line(e))
-        found = {}
-    found = _without_degenerate(found, rejected)
+    found = _global_models(cfg, db_path, images, models_dir / "global", refine_distortion, rejected, " (fallback)")
     before = max((m.num_reg_images() for m in models.values()), default=0)
     record = {"incremental_registered": before, "global_registered": 0, "explained_share": None, "kept": False}
     if found:

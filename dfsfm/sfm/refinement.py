@@ -536,19 +536,18 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
                                 "raise refine.feature_memory_mb or lower refine.max_edge", memo.max_bytes >> 20,
                                 memo.dropped)
                 colmap.set_keypoints(rec, obs.image_id, obs.point2D_idx, xy)
+                reference = np.zeros(len(obs), bool)  # the track segments' reference views, not moved
+                reference[segments.obs[:, 0]] = True
                 if uncertainty is not None:
                     from ..data.colmap_model import to_colmap_xy
                     from .uncertainty import iteration_record
 
-                    reference = np.zeros(len(obs), bool)
-                    reference[segments.obs[:, 0]] = True
                     uncertainty.append(iteration_record(obs.image_id, obs.point2D_idx, obs.point_id, to_colmap_xy(xy),
                                                         variance, reference))
                 if settings.max_sigma_ratio > 0:
                     with timed("uncertain"):
-                        stat["uncertain"] = drop_uncertain(rec, obs.image_id, obs.point2D_idx, variance,
-                                                           segments.obs[:, 0], settings.max_sigma_ratio,
-                                                           settings.max_error)
+                        stat["uncertain"] = drop_uncertain(rec, obs.image_id, obs.point2D_idx, variance, reference,
+                                                           settings.max_sigma_ratio, settings.max_error)
                 shift = np.linalg.norm(xy - obs.xy, axis=1)
                 counts, edges = np.histogram(shift, bins=SHIFT_BINS_PX)
                 stat.update({"tracks": int(len(starts) - 1), "segments": int(len(segments.obs)),
@@ -601,15 +600,14 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
     return history
 
 
-def uncertain_mask(variance: np.ndarray, references: np.ndarray, ratio: float, floor_px: float) -> tuple[np.ndarray, float]:
+def uncertain_mask(variance: np.ndarray, reference: np.ndarray, ratio: float, floor_px: float) -> tuple[np.ndarray, float]:
     """Query observations the refiner cannot place: heatmap sigma above `ratio` x the median sigma
     of the queries and above `floor_px` (sigma is the spread of the heatmap around the refined
     location; on synthetic scenes with exact ground truth the observations in the top 5 % of sigma
-    are > 5 px off in two cases of three). References (not moved) are never uncertain.
-    Returns `(mask (N,), the sigma threshold in px)`."""
+    are > 5 px off in two cases of three). References (`reference (N,)` true: not moved) are never
+    uncertain. Returns `(mask (N,), the sigma threshold in px)`."""
     sigma = np.sqrt(np.maximum(np.asarray(variance, np.float64), 0))
-    query = np.ones(len(sigma), bool)
-    query[np.asarray(references, int)] = False
+    query = ~np.asarray(reference, bool)
     if not query.any():
         return np.zeros(len(sigma), bool), float("nan")
     threshold = max(float(ratio) * float(np.median(sigma[query])), float(floor_px))
@@ -617,12 +615,12 @@ def uncertain_mask(variance: np.ndarray, references: np.ndarray, ratio: float, f
 
 
 def drop_uncertain(rec, image_id: np.ndarray, point2D_idx: np.ndarray, variance: np.ndarray,
-                   references: np.ndarray, ratio: float, floor_px: float) -> dict:
+                   reference: np.ndarray, ratio: float, floor_px: float) -> dict:
     """Remove the observations of `uncertain_mask` from their tracks before bundle adjustment;
     returns what was done for the iteration's statistics."""
     from . import colmap
 
-    mask, threshold = uncertain_mask(variance, references, ratio, floor_px)
+    mask, threshold = uncertain_mask(variance, reference, ratio, floor_px)
     removed = colmap.delete_observations(rec, image_id[mask], point2D_idx[mask])
     return {"sigma_threshold_px": round(threshold, 3), "dropped_observations": int(removed),
             "of": int(len(mask))}
