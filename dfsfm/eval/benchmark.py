@@ -50,6 +50,8 @@ CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 # out of the run's cache key).
 EVAL_ONLY_KEYS = ("dataset", "methods", "benchmark", "output", "images", "demo", "verbose", "num_threads",
                   "task", "tracks", "perf", "match_cache", "report")
+# Dotted sfm options that change how a run computes, not what it computes (left out of the key too).
+NEUTRAL_KEYS = ("refine.feature_store",)
 KEY_VERSION = 3  # bump when the way a run is made changes without a config change
 
 
@@ -94,6 +96,9 @@ def run_key(sfm_cfg: DictConfig, unit: EvalUnit) -> str:
     opts = OmegaConf.to_container(sfm_cfg, resolve=True)
     for k in EVAL_ONLY_KEYS:
         opts.pop(k, None)
+    for dotted in NEUTRAL_KEYS:
+        section, _, k = dotted.rpartition(".")
+        opts.get(section, {}).pop(k, None)
     images = [(n, file_sha1(unit.image_paths[n])) for n in unit.names]
     intr = None if unit.intrinsics is None else [np.round(unit.intrinsics[n], 9).tolist() for n in unit.names]
     refine = opts.get("refine", {})

@@ -304,6 +304,16 @@ class FeatureMap:
         self.rows[-1] = 0
         self.rows[:-1].view(H, W, C).copy_(f.permute(1, 2, 0))
 
+    @classmethod
+    def from_rows(cls, rows: torch.Tensor, height: int, width: int) -> "FeatureMap":
+        """A map over existing `rows (height * width + 1, C)` (the last row zeros), not copied: e.g.
+        a memory-mapped file of `dfsfm.sfm.feature_store`."""
+        if rows.dim() != 2 or rows.shape[0] != height * width + 1:
+            raise ValueError(f"rows of shape {tuple(rows.shape)} are not a {height} x {width} map")
+        fmap = cls.__new__(cls)
+        fmap.height, fmap.width, fmap.channels, fmap.rows = int(height), int(width), int(rows.shape[1]), rows
+        return fmap
+
     @property
     def nbytes(self) -> int:
         return self.rows.numel() * self.rows.element_size()

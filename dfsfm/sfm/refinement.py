@@ -172,20 +172,29 @@ def feature_precision(net, precision: str, device_type: str):
 class FeatureMemo:
     """The refiner's token feature maps of images (`token_features`, as `FeatureMap`s: channels last,
     float16), kept for later chunks and iterations up to `max_bytes`, least recently used first out.
-    Images do not change during refinement, so each image's features are computed once per run when
-    they all fit; float16 is also what cached training features are stored as
-    (`dfsfm.data.feature_cache`). A memo belongs to one refiner (its token map is applied).
+    Images do not change during refinement; float16 is also what cached training features are stored
+    as (`dfsfm.data.feature_cache`). A memo belongs to one refiner (its token map is applied).
+    With `store` (a folder, `refine.feature_store`) every map computed is also written there
+    (`dfsfm.sfm.feature_store`) and a map pushed out of memory, or computed by an earlier run on the
+    same images, is read back from it memory-mapped: each image's features are computed once,
+    whatever `max_bytes`. `computed` / `from_store` count per image name.
     `precision` (`feature_precision`; `auto` resolved per device): `mixed` computes DISK's last
     layer in bfloat16 (features about 2x faster on a CPU with AMX, within ~0.35 % of float32),
     `bfloat16` the whole U-Net under autocast (faster again, measurably less accurate)."""
 
-    def __init__(self, max_bytes: int = 4 << 30, precision: str = "auto"):
-        from collections import OrderedDict
+    def __init__(self, max_bytes: int = 4 << 30, precision: str = "auto", store=None):
+        from collections import Counter, OrderedDict
+        from pathlib import Path
 
         _check_precision(precision)
         self.max_bytes, self.items, self.bytes = int(max_bytes), OrderedDict(), 0
         self.precision = precision  # resolved per device in `features`
-        self.dropped = 0  # feature maps not kept or pushed out: computed again when needed again
+        self.dropped = 0  # feature maps not kept or pushed out: read back from the store, else computed again
+        self.store_root = None if store is None else Path(store).expanduser()
+        self._stores: dict = {}  # (refiner, max_edge, precision, device type) -> FeatureStore
+        self._digests: dict[str, tuple[str, tuple[int, int]]] = {}  # name -> (pixels digest, (h, w))
+        self.computed: Counter = Counter()
+        self.from_store: Counter = Counter()
 
     def get(self, name: str) -> tuple[FeatureMap, float] | None:
         if name not in self.items:
@@ -193,10 +202,8 @@ class FeatureMemo:
         self.items.move_to_end(name)
         return self.items[name]
 
-    def put(self, name: str, feats: torch.Tensor, s: float) -> FeatureMap:
-        """Store `feats (1, C, H, W)` as a float16 `FeatureMap` (bfloat16 ones as they are: exact,
-        and no conversion pass) when it fits, and return it."""
-        fmap = FeatureMap(feats, torch.bfloat16 if feats.dtype == torch.bfloat16 else torch.float16)
+    def keep(self, name: str, fmap: FeatureMap, s: float) -> FeatureMap:
+        """Keep `fmap` (of scale `s`) when it fits, pushing out the least recently used maps."""
         if fmap.nbytes <= self.max_bytes:
             self.items[name] = (fmap, s)
             self.bytes += fmap.nbytes
@@ -208,30 +215,101 @@ class FeatureMemo:
             self.dropped += 1
         return fmap
 
+    def put(self, name: str, feats: torch.Tensor, s: float) -> FeatureMap:
+        """Store `feats (1, C, H, W)` as a float16 `FeatureMap` (bfloat16 ones as they are: exact,
+        and no conversion pass) when it fits, and return it."""
+        return self.keep(name, FeatureMap(feats, torch.bfloat16 if feats.dtype == torch.bfloat16 else torch.float16), s)
+
+    def _store(self, net, max_edge: int, precision: str, device):
+        if self.store_root is None:
+            return None
+        from .feature_store import FeatureStore
+
+        key = (id(net), int(max_edge), precision, torch.device(device).type)
+        if key not in self._stores:
+            self._stores[key] = FeatureStore(self.store_root, net, max_edge, precision, key[3])
+        return self._stores[key]
+
     def features(self, net, load_image, name: str, max_edge: int, device,
                  timings: dict | None = None) -> tuple[FeatureMap, float]:
-        """`(feature map, scale)` of image `name`: kept ones, else computed at most `max_edge` pixels
-        and kept when there is room; the seconds spent computing add to `timings["features"]`."""
+        """`(feature map, scale)` of image `name`: kept ones, else read from the store, else computed
+        at most `max_edge` pixels (and stored); kept when there is room. The seconds spent computing
+        add to `timings["features"]`, those spent reading the store to `timings["feature_store"]`."""
         hit = self.get(name)
         if hit is not None:
             return hit
         t0 = time.perf_counter()
-        x, s = _to_tensor(load_image(name), max_edge, device)
-        with feature_precision(net, resolve_precision(self.precision, x.device), x.device.type):
+        precision = resolve_precision(self.precision, device)
+        store, image = self._store(net, max_edge, precision, device), None
+        if store is not None:
+            if name not in self._digests:
+                from .feature_store import image_digest
+
+                image = load_image(name)
+                self._digests[name] = (image_digest(image), image.shape[:2])
+            digest, (h, w) = self._digests[name]
+            (H, W), s = feature_size(h, w, max_edge)
+            fmap = store.load(digest, H, W, device)
+            if fmap is not None:
+                self.from_store[name] += 1
+                if timings is not None:
+                    timings["feature_store"] = timings.get("feature_store", 0.0) + time.perf_counter() - t0
+                return self.keep(name, fmap, s), s
+        x, s = _to_tensor(load_image(name) if image is None else image, max_edge, device)
+        with feature_precision(net, precision, x.device.type):
             computed = net.token_features(x)
         fmap = self.put(name, computed, s)  # any float dtype: FeatureMap converts once
+        self.computed[name] += 1
+        if store is not None:
+            store.save(self._digests[name][0], fmap)
         if timings is not None:
             timings["features"] = timings.get("features", 0.0) + time.perf_counter() - t0
         return fmap, s
 
+    def report(self) -> dict:
+        """What `summary.json` records: images, computations (each image's at most once with a
+        store), maps read from the store, the store's folders and size."""
+        stores = list(self._stores.values())
+        return {"images": len(set(self.computed) | set(self.from_store)),
+                "computed": int(sum(self.computed.values())),
+                "max_computed_per_image": int(max(self.computed.values(), default=0)),
+                "read_from_store": int(sum(self.from_store.values())),
+                "pushed_out_of_memory": int(self.dropped),
+                "store": [str(st.folder) for st in stores] if stores else None,
+                "store_mb": round(sum(st.size_bytes() for st in stores) / 2 ** 20, 1) if stores else 0.0}
+
+
+def feature_size(h: int, w: int, max_edge: int) -> tuple[tuple[int, int], float]:
+    """The refiner's feature map size `(H, W)` of an `h x w` image at most `max_edge` pixels (0: full
+    size), and its scale to the image."""
+    s = min(1.0, float(max_edge) / max(h, w)) if max_edge else 1.0
+    return ((round(h * s), round(w * s)) if s < 1.0 else (h, w)), s
+
 
 def _to_tensor(image: np.ndarray, max_edge: int, device) -> tuple[torch.Tensor, float]:
     h, w = image.shape[:2]
-    s = min(1.0, float(max_edge) / max(h, w)) if max_edge else 1.0
+    (H, W), s = feature_size(h, w, max_edge)
     x = torch.from_numpy(np.array(image)).to(device).permute(2, 0, 1)[None].float() / 255
     if s < 1.0:
-        x = F.interpolate(x, size=(round(h * s), round(w * s)), mode="area")
+        x = F.interpolate(x, size=(H, W), mode="area")
     return x, s
+
+
+def by_reference_image(segments: Segments, image_id: np.ndarray) -> Segments:
+    """`segments` with whole tracks reordered by the image of their reference view, then of their
+    first query: consecutive chunks then touch few, neighbouring images, and an image's feature map
+    is read for a few chunks in a row instead of for every chunk (the result is the same: each track
+    is refined on its own)."""
+    if len(segments.obs) == 0:
+        return segments
+    first = np.r_[0, np.flatnonzero(np.diff(segments.track)) + 1]  # a track's segments are consecutive
+    counts = np.diff(np.r_[first, len(segments.obs)])
+    query = segments.obs[first, 1]
+    order = np.lexsort((np.where(query >= 0, image_id[np.maximum(query, 0)], -1), image_id[segments.obs[first, 0]]))
+    n = counts[order]
+    ends = np.cumsum(n)
+    rows = np.repeat(first[order], n) + np.arange(int(ends[-1])) - np.repeat(ends - n, n)
+    return Segments(segments.obs[rows], np.repeat(np.arange(len(order)), n), segments.num_tracks)
 
 
 @torch.inference_mode()
@@ -275,6 +353,7 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
     refined = np.asarray(locations, np.float64).copy()
     variance = np.zeros(len(locations))
     net = net.to(device)
+    segments = by_reference_image(segments, np.asarray(image_id))
     total = int(segments.valid.sum())
     bar = tqdm(total=total, desc="refining tracks", unit="obs", disable=not progress)
     for s0, s1 in _chunks(segments, chunk_observations):
@@ -399,6 +478,7 @@ class RefineSettings:
     precision: str = "auto"
     ba_function_tolerance: float = 1e-6
     max_sigma_ratio: float = 2.0  # 0: keep every refined observation, whatever its uncertainty
+    feature_store: bool = True  # the features on disk under the match cache, computed once per image
 
     @classmethod
     def from_config(cls, r) -> "RefineSettings":
@@ -420,11 +500,13 @@ class RefineSettings:
         require(r.get("max_sigma_ratio", 2.0), "refine.max_sigma_ratio",
                 lambda v: isinstance(v, (int, float)) and (v == 0 or v >= 1),
                 "0 (off) or a ratio >= 1 to the median uncertainty")
+        require(r.get("feature_store", True), "refine.feature_store", lambda v: isinstance(v, bool),
+                "true or false", number=False)
         return cls(int(r.iterations), refiner_kind(r.refiner), int(r.max_views), str(r.reference), int(r.ba_ta_rounds),
                    bool(r.topology), float(r.max_error), float(r.min_tri_angle), int(r.ba_max_iterations),
                    resolve_device(str(r.device)), int(r.max_edge), int(r.chunk_observations), int(r.batch_tracks),
                    int(r.feature_memory_mb), str(r.precision), float(r.ba_function_tolerance),
-                   float(r.get("max_sigma_ratio", 2.0)))
+                   float(r.get("max_sigma_ratio", 2.0)), bool(r.get("feature_store", True)))
 
 
 def load_configured_refiner(r):
@@ -529,11 +611,12 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
                                                 settings.batch_tracks, progress, turns, feature_memo=memo,
                                                 timings=split)
                 split["refiner"] -= split.get("features", 0.0)  # the network's matching, features apart
-                if memo.dropped and not warned_memory:
+                if memo.dropped and memo.store_root is None and not warned_memory:
                     warned_memory = True
                     log.warning("refinement: the refiner's feature maps do not all fit in refine.feature_memory_mb=%d "
                                 "(%d maps dropped so far), so they are computed again for later chunks and iterations; "
-                                "raise refine.feature_memory_mb or lower refine.max_edge", memo.max_bytes >> 20,
+                                "raise refine.feature_memory_mb, lower refine.max_edge or set refine.feature_store=true",
+                                memo.max_bytes >> 20,
                                 memo.dropped)
                 colmap.set_keypoints(rec, obs.image_id, obs.point2D_idx, xy)
                 reference = np.zeros(len(obs), bool)  # the track segments' reference views, not moved
