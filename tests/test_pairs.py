@@ -10,7 +10,7 @@ from omegaconf import OmegaConf
 from PIL import Image
 from skimage import data
 
-from dfsfm.sfm.pairs import (ExhaustivePairs, GlobalDescriptor, RetrievalPairs, SequentialPairs,
+from dfsfm.sfm.pairs import (AutoPairs, ExhaustivePairs, GlobalDescriptor, RetrievalPairs, SequentialPairs,
                              exhaustive_pairs, folder_loader, global_descriptors, pairs_from_similarity,
                              retrieval_pairs, sequential_pairs)
 
@@ -158,3 +158,19 @@ def test_pair_configs_instantiate():
             images = dict(zip(names, scene_images()))
             pairs = selector(names, images.__getitem__)
             assert len(pairs) == 15  # top_k = 10 >= n - 1: every pair
+
+
+def test_auto_pairs_are_exhaustive_up_to_the_threshold_then_retrieval():
+    images = scene_images()
+    names = [f"view{i}.png" for i in range(len(images))]
+    loader = dict(zip(names, images)).__getitem__
+    small = AutoPairs(max_exhaustive=7, top_k=1, resize_max=320)
+    assert small(names, loader) == exhaustive_pairs(names) and small.last == "exhaustive"
+    large = AutoPairs(max_exhaustive=6, top_k=1, resize_max=320)
+    pairs = large(names, loader)
+    assert pairs == RetrievalPairs(top_k=1, resize_max=320)(names, loader)
+    assert len(pairs) < 21 and ("view0.png", "view6.png") in pairs and large.last.startswith("retrieval")
+    with pytest.raises(ValueError, match="max_exhaustive"):
+        AutoPairs(max_exhaustive=1)
+    auto = instantiate(OmegaConf.load(CONF / "auto.yaml"))
+    assert isinstance(auto, AutoPairs) and auto.max_exhaustive >= 20

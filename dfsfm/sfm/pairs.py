@@ -225,6 +225,28 @@ class RetrievalPairs(PairSelector):
         return pairs_from_similarity(desc @ desc.T, names, self.top_k)
 
 
+class AutoPairs(PairSelector):
+    """Every pair of a collection of at most `max_exhaustive` images, retrieval pairs (`RetrievalPairs`,
+    `top_k` neighbours per image) of a larger one: exhaustive pairs grow with the square of the
+    images, and beyond a few dozen most of them do not overlap (matching and RANSAC cost the same on
+    them). `last` says which was used."""
+
+    def __init__(self, max_exhaustive: int = 50, top_k: int = 20, resize_max: int = 512, pooling: str = "mean",
+                 gem_p: float = 3.0, device: str = "cpu"):
+        if int(max_exhaustive) < 2:
+            raise ValueError(f"max_exhaustive must be >= 2, got {max_exhaustive}")
+        self.max_exhaustive = int(max_exhaustive)
+        self.retrieval = RetrievalPairs(top_k, resize_max, pooling, gem_p, device)
+        self.last: str | None = None
+
+    def __call__(self, names, image_loader=None):
+        if len(names) <= self.max_exhaustive:
+            self.last = "exhaustive"
+            return exhaustive_pairs(names)
+        self.last = f"retrieval (top {self.retrieval.top_k}; more than {self.max_exhaustive} images)"
+        return self.retrieval(names, image_loader)
+
+
 def folder_loader(folder: str | os.PathLike) -> ImageLoader:
     """An `ImageLoader` reading ``folder / name`` with `load_image`."""
     root = Path(folder)
