@@ -19,7 +19,7 @@ def main(cfg: DictConfig) -> None:
     except SfMError as e:
         log.error("%s", e)
         sys.exit(1)
-    print_summary(summary, cfg)
+    print_summary(summary)
 
 
 if __name__ == "__main__":

@@ -10,9 +10,14 @@ from PIL import Image
 
 from dfsfm.sfm.colmap import camera_to_colmap, outer_fraction
 from dfsfm.geometry import Camera
-from dfsfm.sfm.cameras import build_cameras, distortion_choice, distortion_mode, focal_warnings
+from dfsfm.sfm.cameras import CameraSettings, build_cameras, distortion_choice, distortion_mode, focal_warnings
 from dfsfm.sfm.inputs import ImageSet
 from dfsfm.sfm.pipeline import SfMError, validate_config
+
+
+def camera(**overrides):
+    """The checked `camera` settings of conf/sfm.yaml with `camera.key=value` overrides."""
+    return CameraSettings.from_config(cfg(**overrides).camera)
 
 
 def write(path: Path, size, focal_35mm=None, model=None):
@@ -37,7 +42,7 @@ def image_set(tmp_path, specs):
 
 def test_exif_35mm_focal_becomes_a_prior(tmp_path):
     images = image_set(tmp_path, [("a.jpg", (600, 400), 28, "X1"), ("b.jpg", (600, 400), None, None)])
-    cameras, image_camera, info = build_cameras(cfg(**{"camera.mode": "per_image"}), images)
+    cameras, image_camera, info = build_cameras(camera(**{"camera.mode": "per_image"}), images)
     cam_a, prior_a = cameras[image_camera["a.jpg"]]
     cam_b, prior_b = cameras[image_camera["b.jpg"]]
     assert prior_a and cam_a.model == "SIMPLE_RADIAL"
@@ -53,21 +58,21 @@ def test_exif_35mm_focal_becomes_a_prior(tmp_path):
 
 def test_camera_mode_auto(tmp_path):
     same = image_set(tmp_path, [("a.jpg", (600, 400), 28, "X1"), ("b.jpg", (600, 400), 28, "X1")])
-    cameras, image_camera, info = build_cameras(cfg(), same)
+    cameras, image_camera, info = build_cameras(camera(), same)
     assert info["mode"] == "single" and len(cameras) == 1
     (tmp_path / "mixed").mkdir()
     mixed = image_set(tmp_path / "mixed", [("a.jpg", (600, 400), 28, "X1"), ("b.jpg", (600, 400), 28, "X1"),
                                            ("c.jpg", (400, 300), 28, "X1")])
-    cameras, image_camera, info = build_cameras(cfg(), mixed)
+    cameras, image_camera, info = build_cameras(camera(), mixed)
     assert info["mode"] == "per_image" and len(cameras) == 3
     (tmp_path / "bodies").mkdir()
     bodies = image_set(tmp_path / "bodies", [("a.jpg", (600, 400), 28, "X1"), ("b.jpg", (600, 400), 28, "Y2")])
-    assert build_cameras(cfg(), bodies)[2]["mode"] == "per_image"
+    assert build_cameras(camera(), bodies)[2]["mode"] == "per_image"
     # single with mixed sizes: one camera per size
-    cameras, _, info = build_cameras(cfg(**{"camera.mode": "single"}), mixed)
+    cameras, _, info = build_cameras(camera(**{"camera.mode": "single"}), mixed)
     assert info["mode"] == "single" and len(cameras) == 2
     with pytest.raises(ValueError, match="camera.mode='shared' must be one of auto, single, per_image"):
-        build_cameras(cfg(**{"camera.mode": "shared"}), mixed)
+        camera(**{"camera.mode": "shared"})
     with pytest.raises(SfMError, match="camera.mode='shared'"):  # checked before a run starts
         validate_config(cfg(**{"camera.mode": "shared"}))
 
@@ -93,23 +98,23 @@ def test_distortion_is_refined_only_when_the_matches_reach_the_outer_image():
     # a camera per image of another size: the radius is each image's own
     assert outer_fraction([(np.array([[0.0, 0.0], [50.0, 40.0]]), 100, 80)]) == 0.5
 
-    auto = distortion_choice(cfg(), uniform)
+    auto = distortion_choice(camera(), uniform)
     assert auto == {"refined": True, "outer_fraction": pytest.approx(0.41, abs=0.01)}
-    assert distortion_choice(cfg(), centred)["refined"] is False
-    assert distortion_choice(cfg(), [])["refined"] is False  # nothing to observe it with
+    assert distortion_choice(camera(), centred)["refined"] is False
+    assert distortion_choice(camera(), [])["refined"] is False  # nothing to observe it with
     # mapping has its own, lower bar; raw (not quantized) keypoints keep COLMAP's free k there
     fifteen = [(np.array([[0.0, 0.0]] * 15 + [[w / 2, h / 2]] * 85), w, h)]  # 15 % in the outer image
-    assert distortion_choice(cfg(), fifteen)["refined"] is False
-    assert distortion_choice(cfg(), fifteen, "mapping")["refined"] is True
-    assert distortion_choice(cfg(), centred, "mapping")["refined"] is False
-    assert distortion_choice(cfg(), centred, "mapping", quantized=False)["refined"] is True
+    assert distortion_choice(camera(), fifteen)["refined"] is False
+    assert distortion_choice(camera(), fifteen, "mapping")["refined"] is True
+    assert distortion_choice(camera(), centred, "mapping")["refined"] is False
+    assert distortion_choice(camera(), centred, "mapping", quantized=False)["refined"] is True
     with pytest.raises(ValueError, match="stage='coarse'"):
-        distortion_choice(cfg(), centred, "coarse")
-    assert distortion_choice(cfg(**{"camera.distortion_min_outer": 0.0}), centred)["refined"] is True
-    assert distortion_choice(cfg(**{"camera.distortion": "refine"}), centred)["refined"] is True
-    assert distortion_choice(cfg(**{"camera.distortion": "fixed"}), uniform, "mapping", False)["refined"] is False
-    known = cfg(**{"camera.known_intrinsics": True})
-    assert distortion_mode(known) == "known" and distortion_mode(cfg()) == "auto"
+        distortion_choice(camera(), centred, "coarse")
+    assert distortion_choice(camera(**{"camera.distortion_min_outer": 0.0}), centred)["refined"] is True
+    assert distortion_choice(camera(**{"camera.distortion": "refine"}), centred)["refined"] is True
+    assert distortion_choice(camera(**{"camera.distortion": "fixed"}), uniform, "mapping", False)["refined"] is False
+    known = camera(**{"camera.known_intrinsics": True})
+    assert distortion_mode(known) == "known" and distortion_mode(camera()) == "auto"
     assert distortion_choice(known, uniform, "mapping", False)["refined"] is False
 
 

@@ -18,7 +18,7 @@ import helpers
 from dfsfm.data.files import FolderLock
 from dfsfm.data.synthetic import SyntheticConfig, generate
 from dfsfm.sfm import colmap
-from dfsfm.sfm.inputs import resolve_inputs
+from dfsfm.sfm.inputs import InputSettings, resolve_inputs
 from dfsfm.sfm.pipeline import SfMError, run_sfm
 from dfsfm.sfm.stages import KILL_AT_ENV
 
@@ -225,7 +225,7 @@ def test_a_large_image_is_kept_at_full_size_and_said_so(tmp_path, caplog):
     cv2.imwrite(str(folder / "big.jpg"), rng.integers(0, 255, (6000, 8000, 3), np.uint8))
     cv2.imwrite(str(folder / "small.jpg"), rng.integers(0, 255, (480, 640, 3), np.uint8))
     with caplog.at_level(logging.INFO, logger="dfsfm"):
-        images = resolve_inputs(helpers.sfm_config(images=str(folder)), progress=False)
+        images = resolve_inputs(InputSettings.from_config(helpers.sfm_config(images=str(folder))), progress=False)
     assert images.sizes["big.jpg"] == (8000, 6000)
     assert "1 image(s) are larger than 4000 px (largest 8000x6000" in caplog.text
 

@@ -3,14 +3,14 @@
 import numpy as np
 from omegaconf import OmegaConf
 
-from dfsfm.sfm.filters import apply_filters, background_mask, mutual_mask
+from dfsfm.sfm.filters import FilterSettings, apply_filters, background_mask, mutual_mask
 from dfsfm.sfm.matchers import Matches
 
 
-def cfg(**kw):
+def settings(**kw):
     base = {"min_score": 0.0, "mutual": False, "mutual_tolerance": 4.0,
             "background": {"enabled": False, "dark": 30.0, "flat": 4.0, "window": 9}}
-    return OmegaConf.merge(base, kw)
+    return FilterSettings.from_config(OmegaConf.merge(base, kw))
 
 
 def test_background_mask_hits_only_dark_uniform_regions():
@@ -35,6 +35,7 @@ def test_apply_filters_counts_each_filter():
     k0 = np.array([[5.0, 5], [40, 40], [45, 20], [50, 50]])
     m = Matches(k0, k0 + 1, np.array([0.9, 0.1, 0.8, 0.9]))
     bwd = Matches(m.kpts1[[0, 1, 2]], m.kpts0[[0, 1, 2]], np.ones(3))
-    kept, removed = apply_filters(cfg(min_score=0.5, mutual=True, background={"enabled": True}), m, img, img, bwd)
+    kept, removed = apply_filters(settings(min_score=0.5, mutual=True, background={"enabled": True}), m, img, img,
+                                  bwd)
     assert removed == {"min_score": 1, "background": 1, "mutual": 1}
     np.testing.assert_allclose(kept.kpts0, [[45, 20]])

@@ -16,7 +16,8 @@ from dfsfm.data.synthetic import SyntheticConfig, generate
 from dfsfm.geometry.pose_errors import pairwise_pose_errors
 from dfsfm.sfm import colmap
 from dfsfm.data.colmap_model import read_model
-from dfsfm.sfm.pipeline import SfMError, pixel_threshold, run_sfm
+from dfsfm.sfm.coarse_settings import pixel_threshold
+from dfsfm.sfm.pipeline import SfMError, run_sfm
 from dfsfm.sfm.console import print_summary
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -141,7 +141,7 @@ def test_the_global_mapper_is_kept_when_it_registers_more_and_agrees_with_the_pa
 
     from dfsfm.geometry import relative_pose, relative_pose_error
     from dfsfm.sfm import colmap
-    from dfsfm.sfm.pipeline import _global_fallback
+    from dfsfm.sfm.pipeline import _global_fallback, validate_config
     from helpers import sfm_config
 
     db = tmp_path / "database.db"
@@ -149,7 +149,8 @@ def test_the_global_mapper_is_kept_when_it_registers_more_and_agrees_with_the_pa
     images = SimpleNamespace(image_dir=tmp_path / "images", names=sorted(truth))
     (tmp_path / "images").mkdir()
     summary = {}
-    kept = _global_fallback(sfm_config(), db, images, tmp_path / "models", {}, [], True, summary)
+    cfg = sfm_config()
+    kept = _global_fallback(cfg, validate_config(cfg), db, images, tmp_path / "models", {}, [], True, summary)
     assert summary["mapping_fallback"]["kept"] and summary["mapping_fallback"]["explained_share"] > 0.9
     rec = max(kept.values(), key=lambda m: m.num_reg_images())
     assert rec.num_reg_images() == len(truth)
@@ -160,5 +161,6 @@ def test_the_global_mapper_is_kept_when_it_registers_more_and_agrees_with_the_pa
     assert np.max(errors) < 1.0  # degrees
     summary = {}
     strict = sfm_config(**{"checks.pair_max_error_px": 1e-4})
-    assert _global_fallback(strict, db, images, tmp_path / "models2", {}, [], True, summary) == {}
+    assert _global_fallback(strict, validate_config(strict), db, images, tmp_path / "models2", {}, [], True,
+                            summary) == {}
     assert not summary["mapping_fallback"]["kept"] and summary["mapping_fallback"]["global_registered"] == len(truth)

@@ -7,15 +7,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from omegaconf import DictConfig
 
 from ..data.images import focal_px_from_exif, read_exif_focal
 from ..geometry import Camera
 
 CAMERA_MODES = ("auto", "single", "per_image")
+DISTORTION_MODES = ("auto", "refine", "fixed")
 
 
-def build_cameras(cfg: DictConfig, images):
+def build_cameras(camera: "CameraSettings", images):
     """COLMAP cameras and the camera of each image.
 
     Unknown intrinsics (default): SIMPLE_RADIAL, focal from EXIF when present, else
@@ -26,10 +26,8 @@ def build_cameras(cfg: DictConfig, images):
     `camera.known_intrinsics=true`: PINHOLE from the scene folder's intrins/, kept fixed.
     Returns (cameras: id -> (Camera, has_prior_focal), image_camera: name -> id, focal_sources).
     """
-    mode = cfg.camera.mode
-    if mode not in CAMERA_MODES:
-        raise ValueError(f"camera.mode={mode!r} must be one of {', '.join(CAMERA_MODES)}")
-    exif = {} if cfg.camera.known_intrinsics else {n: read_exif_focal(images.paths[n]) or {} for n in images.names}
+    mode = camera.mode
+    exif = {} if camera.known_intrinsics else {n: read_exif_focal(images.paths[n]) or {} for n in images.names}
     if mode == "auto":
         bodies = {(images.sizes[n], exif.get(n, {}).get("make"), exif.get(n, {}).get("model"))
                   for n in images.names}
@@ -40,7 +38,7 @@ def build_cameras(cfg: DictConfig, images):
     shared: dict[tuple, int] = {}
     for name in images.names:
         w, h = images.sizes[name]
-        if cfg.camera.known_intrinsics:
+        if camera.known_intrinsics:
             K = images.intrinsics[name]
             cam, prior = Camera.from_K(K, w, h), True
             sources["known"] += 1
@@ -50,7 +48,7 @@ def build_cameras(cfg: DictConfig, images):
             prior = f is not None
             sources["exif" if prior else "prior"] += 1
             if f is None:
-                f = float(cfg.camera.focal_prior_factor) * max(w, h)
+                f = camera.focal_prior_factor * max(w, h)
             cam = Camera("SIMPLE_RADIAL", w, h, np.array([f, (w - 1) / 2, (h - 1) / 2, 0.0]))
             key = (w, h) if mode == "single" else name
         if key not in shared:
@@ -60,15 +58,13 @@ def build_cameras(cfg: DictConfig, images):
     return cameras, image_camera, {"mode": mode, **sources}
 
 
-DISTORTION_MODES = ("auto", "refine", "fixed")
-
-
-def distortion_mode(cfg: DictConfig) -> str:
+def distortion_mode(camera: "CameraSettings") -> str:
     """`camera.distortion`, or `known` with `camera.known_intrinsics` (cameras held as given)."""
-    return "known" if cfg.camera.known_intrinsics else str(cfg.camera.distortion)
+    return "known" if camera.known_intrinsics else camera.distortion
 
 
-def distortion_choice(cfg: DictConfig, observations, stage: str = "refinement", quantized: bool = True) -> dict:
+def distortion_choice(camera: "CameraSettings", observations, stage: str = "refinement",
+                      quantized: bool = True) -> dict:
     """Whether a stage's bundle adjustments refine the cameras' radial distortion k
     (`camera.distortion`), from `observations` (`(xy, W, H)` per image): before mapping the
     verified matches' keypoints (`colmap.verified_observations`), before refinement the coarse
@@ -91,11 +87,11 @@ def distortion_choice(cfg: DictConfig, observations, stage: str = "refinement", 
     """
     from .colmap import outer_fraction
 
-    bars = {"mapping": cfg.camera.distortion_min_outer_mapping, "refinement": cfg.camera.distortion_min_outer}
+    bars = {"mapping": camera.distortion_min_outer_mapping, "refinement": camera.distortion_min_outer}
     if stage not in bars:
         raise ValueError(f"stage={stage!r} is not mapping or refinement")
     frac = outer_fraction(observations)
-    mode = distortion_mode(cfg)
+    mode = distortion_mode(camera)
     if mode == "auto":
         refined = not quantized or (frac is not None and frac >= float(bars[stage]))
     else:
@@ -127,7 +123,7 @@ def focal_warnings(rec, plausible_ratio) -> list[str]:
 PRINCIPAL_POINT_MODES = ("auto", "refine", "fixed")
 
 
-@dataclass
+@dataclass(frozen=True)
 class PrincipalPointSettings:
     """`camera.principal_point*`, checked."""
 
@@ -158,6 +154,45 @@ class PrincipalPointSettings:
         return cls(str(values["principal_point"]), float(values["principal_point_min_shift"]),
                    float(values["principal_point_min_shift_px"]), float(values["principal_point_min_significance"]),
                    float(values["principal_point_max_shift"]))
+
+
+@dataclass(frozen=True)
+class CameraSettings:
+    """`camera`, checked: how the cameras are built (`build_cameras`), whether bundle adjustment
+    refines their distortion (`distortion_choice`) and principal points (`principal_point`), and the
+    focal lengths that are plausible (`focal_warnings`)."""
+
+    mode: str  # one of CAMERA_MODES
+    known_intrinsics: bool
+    focal_prior_factor: float
+    plausible_focal_ratio: tuple[float, float]
+    distortion: str  # one of DISTORTION_MODES
+    distortion_min_outer: float
+    distortion_min_outer_mapping: float
+    principal_point: PrincipalPointSettings
+
+    @classmethod
+    def from_config(cls, camera) -> "CameraSettings":
+        from .options import require
+
+        require(camera.mode, "camera.mode", lambda v: v in CAMERA_MODES, f"one of {', '.join(CAMERA_MODES)}",
+                number=False)
+        require(camera.known_intrinsics, "camera.known_intrinsics", lambda v: isinstance(v, bool), "true or false",
+                number=False)
+        require(camera.focal_prior_factor, "camera.focal_prior_factor", lambda v: v > 0,
+                "a number > 0 (focal = factor x the longest image side)")
+        ratio = camera.plausible_focal_ratio
+        require(ratio, "camera.plausible_focal_ratio",
+                lambda v: len(v) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+                and 0 <= v[0] < v[1], "a pair [low, high] of focal / longest side ratios, 0 <= low < high",
+                number=False)
+        require(camera.distortion, "camera.distortion", lambda v: v in DISTORTION_MODES,
+                f"one of {', '.join(DISTORTION_MODES)}", number=False)
+        for key in ("distortion_min_outer", "distortion_min_outer_mapping"):
+            require(camera[key], f"camera.{key}", lambda v: 0 <= v <= 1, "a number in [0, 1]")
+        return cls(str(camera.mode), bool(camera.known_intrinsics), float(camera.focal_prior_factor),
+                   (float(ratio[0]), float(ratio[1])), str(camera.distortion), float(camera.distortion_min_outer),
+                   float(camera.distortion_min_outer_mapping), PrincipalPointSettings.from_config(camera))
 
 
 def principal_point_choice(rec, settings: PrincipalPointSettings, refine_distortion: bool = True,

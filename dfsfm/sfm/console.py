@@ -91,7 +91,7 @@ def _checks(ev: dict, warnings: int) -> str:
     return "  ".join(parts) + ("  ok" if not warnings else f"  {warnings} warning(s), see above and summary.json")
 
 
-def print_summary(summary: dict, cfg=None) -> None:
+def print_summary(summary: dict) -> None:
     c = summary["coarse"]
     lines = [f"images      {c['registered_images']}/{summary['images']['total']} registered"
              f" ({summary['cameras']['count']} camera(s)"

@@ -15,10 +15,47 @@ never re-runs the matcher.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 
 from .matchers import Matches
+from .options import require
+
+
+@dataclass(frozen=True)
+class BackgroundSettings:
+    """`filters.background`, checked."""
+
+    enabled: bool = False
+    dark: float = 30.0
+    flat: float = 4.0
+    window: int = 9
+
+
+@dataclass(frozen=True)
+class FilterSettings:
+    """`filters`, checked."""
+
+    min_score: float = 0.0  # 0: off
+    mutual: bool = False
+    mutual_tolerance: float = 4.0
+    background: BackgroundSettings = BackgroundSettings()
+
+    @classmethod
+    def from_config(cls, filters) -> "FilterSettings":
+        b = filters.background
+        require(filters.min_score, "filters.min_score", lambda v: v >= 0, "a number >= 0 (0: off)")
+        for option, value in (("filters.mutual", filters.mutual), ("filters.background.enabled", b.enabled)):
+            require(value, option, lambda v: isinstance(v, bool), "true or false", number=False)
+        require(filters.mutual_tolerance, "filters.mutual_tolerance", lambda v: v > 0, "a number of pixels > 0")
+        for key in ("dark", "flat"):
+            require(b[key], f"filters.background.{key}", lambda v: v >= 0, "a number of 8-bit levels >= 0")
+        require(b.window, "filters.background.window", lambda v: isinstance(v, int) and v >= 1,
+                "an integer >= 1 (pixels)")
+        return cls(filters.min_score, bool(filters.mutual), filters.mutual_tolerance,
+                   BackgroundSettings(bool(b.enabled), b.dark, b.flat, int(b.window)))
 
 
 def local_stats(image: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
@@ -54,23 +91,23 @@ def mutual_mask(forward: Matches, backward: Matches, tolerance: float) -> np.nda
     return np.isfinite(dist)
 
 
-def apply_filters(cfg, matches: Matches, image0: np.ndarray | None, image1: np.ndarray | None,
+def apply_filters(settings: FilterSettings, matches: Matches, image0: np.ndarray | None, image1: np.ndarray | None,
                   backward: Matches | None = None) -> tuple[Matches, dict[str, int]]:
     """Run the enabled filters in order; returns the kept matches and removed counts per filter."""
     removed: dict[str, int] = {}
     keep = np.ones(len(matches), bool)
-    if cfg.min_score > 0:
-        k = matches.scores >= cfg.min_score
+    if settings.min_score > 0:
+        k = matches.scores >= settings.min_score
         removed["min_score"] = int((keep & ~k).sum())
         keep &= k
-    if cfg.background.enabled:
-        b = cfg.background
+    if settings.background.enabled:
+        b = settings.background
         bad = (background_mask(image0, matches.kpts0, b.dark, b.flat, b.window)
                | background_mask(image1, matches.kpts1, b.dark, b.flat, b.window))
         removed["background"] = int((keep & bad).sum())
         keep &= ~bad
-    if cfg.mutual and backward is not None:
-        k = mutual_mask(matches, backward, cfg.mutual_tolerance)
+    if settings.mutual and backward is not None:
+        k = mutual_mask(matches, backward, settings.mutual_tolerance)
         removed["mutual"] = int((keep & ~k).sum())
         keep &= k
     return matches.select(keep), removed

@@ -6,15 +6,19 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import OmegaConf
 from tqdm import tqdm
 
 from ..data.files import file_sha1
 from ..data.images import ImageReadError, list_images, load_image
 from ..data.scene import SceneFormatError, read_scene
 from .options import SfMError
+
+if TYPE_CHECKING:
+    from ..data.synthetic import SyntheticConfig
 
 log = logging.getLogger("dfsfm")
 
@@ -41,12 +45,46 @@ class ImageSet:
         return self._cache[name]
 
 
-def resolve_inputs(cfg: DictConfig, progress: bool = True) -> ImageSet:
-    """The image folder of `cfg.images` (a folder of images or a scene folder), checked."""
-    if cfg.images is None:
-        root = make_demo_scene(cfg, progress)
+@dataclass(frozen=True)
+class InputSettings:
+    """`images` and, where it is null, `demo` (the synthetic scene made instead), checked."""
+
+    images: Path | None  # a folder of images or a scene folder; None: the demo scene
+    demo: SyntheticConfig | None = None  # the demo scene, where `images` is None
+
+    @classmethod
+    def from_config(cls, cfg) -> "InputSettings":
+        """From the run's top-level `images` and `demo` options (`demo` is read only without `images`)."""
+        if cfg.images is not None:
+            return cls(Path(str(cfg.images)).expanduser())
+        from ..data.synthetic import SyntheticConfig, SyntheticError, validate
+
+        demo = OmegaConf.to_container(cfg.demo, resolve=True)
+        out = demo.pop("out", None)
+        if not isinstance(out, str) or not out:
+            raise ValueError(f"demo.out={out!r} must be a folder (the demo scene is written there)")
+        unknown = sorted(set(demo) - (set(SyntheticConfig.__dataclass_fields__) - {"overwrite"}))
+        if unknown:
+            raise ValueError(f"demo.{unknown[0]}={demo[unknown[0]]!r} must be an option of the demo scene "
+                             "(dfsfm.data.synthetic.SyntheticConfig)")
+        # the demo folder belongs to dfsfm: a changed demo configuration replaces it
+        scene = SyntheticConfig(out=str(Path(out)), overwrite=True, **demo)
+        try:
+            validate(scene)
+        except SyntheticError as e:
+            raise ValueError(f"demo.{e}") from e
+        return cls(None, scene)
+
+
+def resolve_inputs(settings: InputSettings, progress: bool = True, known_intrinsics: bool = False,
+                   known_poses: bool = False) -> ImageSet:
+    """The image folder of `images` (a folder of images or a scene folder), checked; the demo scene
+    (made once) where it is not given. `known_intrinsics` (`camera.known_intrinsics`) needs the
+    scene folder's intrins/, `known_poses` (`mapping.mapper=known_poses`) its poses/."""
+    if settings.images is None:
+        root = make_demo_scene(settings.demo, progress)
     else:
-        root = Path(str(cfg.images)).expanduser()
+        root = settings.images
     if not root.exists():
         raise SfMError(f"images={root}: no such folder")
     if not root.is_dir():
@@ -57,7 +95,7 @@ def resolve_inputs(cfg: DictConfig, progress: bool = True) -> ImageSet:
         try:
             scene = read_scene(root)
         except SceneFormatError as e:
-            if cfg.camera.known_intrinsics:
+            if known_intrinsics:
                 raise SfMError(str(e)) from e
             log.warning("scene folder ground truth ignored: %s", e)
             scene = None
@@ -96,9 +134,9 @@ def resolve_inputs(cfg: DictConfig, progress: bool = True) -> ImageSet:
                  len(large), LARGE_IMAGE_PX, w, h, w * h * 3 / 2 ** 20)
     if len(names) < 2:
         raise SfMError(f"images={root}: {len(names)} readable image(s) in {image_dir}; SfM needs at least 2")
-    if cfg.camera.known_intrinsics and intrinsics is None:
+    if known_intrinsics and intrinsics is None:
         raise SfMError(f"camera.known_intrinsics=true but {root} has no intrins/ folder with a K per image")
-    if cfg.mapping.mapper == "known_poses" and poses is None:
+    if known_poses and poses is None:
         raise SfMError(f"mapping.mapper=known_poses but {root} is not a scene folder with a poses/ file per image")
     return ImageSet(image_dir, names, sizes, ok_paths, intrinsics, poses, skipped, digests)
 
@@ -106,11 +144,9 @@ def resolve_inputs(cfg: DictConfig, progress: bool = True) -> ImageSet:
 LARGE_IMAGE_PX = 4000  # longest side above which a run says how it handles the image
 
 
-def make_demo_scene(cfg: DictConfig, progress: bool = True) -> Path:
-    """Generate (once; cached by configuration) the small synthetic scene used when no images are given."""
-    from ..data.synthetic import SyntheticConfig, generate
+def make_demo_scene(scene, progress: bool = True) -> Path:
+    """Generate (once; cached by configuration) the small synthetic scene used when no images are
+    given: `scene`, a `dfsfm.data.synthetic.SyntheticConfig` (`InputSettings.demo`)."""
+    from ..data.synthetic import generate
 
-    demo = OmegaConf.to_container(cfg.demo, resolve=True)
-    out = Path(demo.pop("out"))
-    # the demo folder belongs to dfsfm: a changed demo configuration replaces it
-    return generate(SyntheticConfig(out=str(out), overwrite=True, **demo), progress=progress)
+    return generate(scene, progress=progress)

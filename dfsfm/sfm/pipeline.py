@@ -21,8 +21,10 @@ previous/              the results of the run before this one, moved aside when 
 
 The stages' parts live beside it: `inputs` (the images), `cameras`, `stages` (time, memory, fault
 points), `options` (checks, `SfMError`), `colmap` (pycolmap), `match_cache`, `matchers`, `pairs`,
-`orientation`, `filters`, `quantization`, `refinement`, `uncertainty` (the refiner's per-observation
-uncertainty file), `evidence` (the final model's checks), `report`.
+`orientation`, `filters`, `quantization`, `coarse_settings` (quantization, verification, mapping),
+`refinement`, `uncertainty` (the refiner's per-observation uncertainty file), `evidence` (the final
+model's checks), `report`. This module is the one that reads the configuration: `validate_config`
+builds each stage's checked settings once (their `from_config`) and the stages take those.
 """
 
 from __future__ import annotations
@@ -33,7 +35,9 @@ import os
 import shutil
 import tempfile
 from contextlib import nullcontext
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from hydra.utils import instantiate
@@ -41,77 +45,63 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from ..data.files import FolderLock, FolderLockedError, atomic_write_text, file_sha1
-from .cameras import (CAMERA_MODES, DISTORTION_MODES, PrincipalPointSettings, build_cameras, distortion_choice,
-                      distortion_mode, focal_warnings)
-from .inputs import ImageSet, resolve_inputs
-from .options import SfMError, error_line, require
+from .cameras import CameraSettings, build_cameras, distortion_choice, distortion_mode, focal_warnings
+from .coarse_settings import MappingSettings, QuantizationSettings, VerificationSettings
+from .filters import FilterSettings
+from .inputs import ImageSet, InputSettings, resolve_inputs
+from .options import SfMError, error_line
 from .stages import StageLog, fault_point, thread_count
+
+if TYPE_CHECKING:
+    from .evidence import CheckSettings
+    from .orientation import OrientationSettings
+    from .refinement import RefineSettings
 
 log = logging.getLogger("dfsfm")
 
 
 # ---- the task ------------------------------------------------------------------------------------
-MAPPERS = ("incremental", "global", "known_poses")
-FALLBACKS = ("global", "none")
+@dataclass(frozen=True)
+class RunSettings:
+    """Every stage's checked settings, built once from the configuration (`validate_config`) and
+    handed to the stages; the stages never read the configuration themselves."""
+
+    inputs: InputSettings
+    camera: CameraSettings
+    orientation: OrientationSettings
+    filters: FilterSettings
+    quantization: QuantizationSettings
+    verification: VerificationSettings
+    mapping: MappingSettings
+    refine: RefineSettings
+    checks: CheckSettings
 
 
-def validate_config(cfg: DictConfig) -> None:
-    """Every option a run reads, checked before anything runs: `SfMError` naming the first bad one."""
+def validate_config(cfg: DictConfig) -> RunSettings:
+    """Every option a run reads, checked before anything runs: each stage's settings (their
+    `from_config`), then what ties stages together; `SfMError` naming the first bad option.
+    Returns the settings."""
     from .evidence import CheckSettings
     from .orientation import OrientationSettings
     from .refinement import RefineSettings
 
-    def number(option, ok, what):
-        require(OmegaConf.select(cfg, option), option, ok, what)
-
     try:
-        for key in ("r", "detector_r"):
-            number(f"quantization.{key}", lambda v: v >= 0, "a number >= 0 (0 disables quantization)")
-        RefineSettings.from_config(cfg.refine)
-        OrientationSettings.from_config(cfg.orientation)
-        PrincipalPointSettings.from_config(cfg.camera)
-        CheckSettings.from_config(cfg.get("checks"))
-        require(cfg.camera.mode, "camera.mode", lambda v: v in CAMERA_MODES, f"one of {', '.join(CAMERA_MODES)}",
-                number=False)
-        number("mapping.attempts", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1")
-        require(cfg.mapping.mapper, "mapping.mapper", lambda v: v in MAPPERS, f"one of {', '.join(MAPPERS)}",
-                number=False)
-        require(OmegaConf.select(cfg, "mapping.fallback", default="none"), "mapping.fallback",
-                lambda v: v in FALLBACKS, f"one of {', '.join(FALLBACKS)}", number=False)
-        for option in ("verification.min_inlier_ratio", "verification.weak_pair_min_inlier_ratio"):
-            number(option, lambda v: 0 <= v < 1, "a number in [0, 1)")
-        number("verification.keep_top_k", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1")
-        number("verification.max_num_trials", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1")
-        require(OmegaConf.select(cfg, "verification.shared_focal", default=True), "verification.shared_focal",
-                lambda v: isinstance(v, bool), "true or false", number=False)
-        require(cfg.camera.distortion, "camera.distortion", lambda v: v in DISTORTION_MODES,
-                f"one of {', '.join(DISTORTION_MODES)}", number=False)
-        for option in ("camera.distortion_min_outer", "camera.distortion_min_outer_mapping"):
-            number(option, lambda v: 0 <= v <= 1, "a number in [0, 1]")
+        settings = RunSettings(
+            inputs=InputSettings.from_config(cfg), camera=CameraSettings.from_config(cfg.camera),
+            orientation=OrientationSettings.from_config(cfg.orientation),
+            filters=FilterSettings.from_config(cfg.filters),
+            quantization=QuantizationSettings.from_config(cfg.quantization),
+            verification=VerificationSettings.from_config(cfg.verification),
+            mapping=MappingSettings.from_config(cfg.mapping), refine=RefineSettings.from_config(cfg.refine),
+            checks=CheckSettings.from_config(cfg.get("checks")))
     except ValueError as e:
         raise SfMError(str(e)) from e
-    if cfg.mapping.mapper == "known_poses" and cfg.matcher.get("name") == "sift":
-        raise SfMError("mapping.mapper=known_poses needs a dfsfm matcher (matcher=sift writes its own cameras)")
-    for option in ("verification.ransac_max_error", "mapping.max_error"):
-        pixel_threshold(OmegaConf.select(cfg, option), 0, option)
-
-
-RAW_KEYPOINT_THRESHOLD_PX = 4.0  # COLMAP's default, for keypoints that are not snapped to a grid
-
-
-def pixel_threshold(value, r: float, option: str) -> float:
-    """A verification / mapping threshold in pixels; `auto` ties it to the quantization cell `r`.
-
-    Snapping to an `r`-pixel grid moves a point by up to r/2 along each axis, so `auto` is r/2
-    (4 px for the default r = 8), or COLMAP's 4 px for unquantized keypoints (r = 0). Measured on
-    the three development scenes (temple, mobilebrick, lund door): for r = 8, 4 px beat 2, 6 and
-    8 px; for r = 4, 2 px beat 3 and 4 px (docs/coarse-stage.md).
-    """
-    if value == "auto":
-        return float(r) / 2 if r > 0 else RAW_KEYPOINT_THRESHOLD_PX
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0:
-        raise SfMError(f"{option}={value!r} must be a number of pixels > 0 or 'auto' (half of quantization.r)")
-    return float(value)
+    if settings.mapping.mapper == "known_poses":
+        if cfg.matcher.get("name") == "sift":
+            raise SfMError("mapping.mapper=known_poses needs a dfsfm matcher (matcher=sift writes its own cameras)")
+        if not settings.camera.known_intrinsics:  # known poses come with K
+            settings = replace(settings, camera=replace(settings.camera, known_intrinsics=True))
+    return settings
 
 
 def _atomic_write_json(path: Path, data: dict) -> None:
@@ -227,12 +217,11 @@ def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]],
     return forward, backward, matcher
 
 
-def filter_matches(cfg: DictConfig, images: ImageSet, forward: dict, backward: dict):
-    """Apply `cfg.filters` to every pair; returns the kept matches and removed counts per filter."""
+def filter_matches(f: FilterSettings, images: ImageSet, forward: dict, backward: dict):
+    """Apply the filters `f` to every pair; returns the kept matches and removed counts per filter."""
     from .filters import apply_filters
 
-    f = cfg.filters
-    need_images = bool(f.background.enabled)
+    need_images = f.background.enabled
 
     def image(name):
         return images.load(name) if need_images else None
@@ -245,15 +234,18 @@ def filter_matches(cfg: DictConfig, images: ImageSet, forward: dict, backward: d
     return kept, totals
 
 
-def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, summary: dict,
+def coarse_sfm(cfg: DictConfig, settings: RunSettings, images: ImageSet, out: Path, stages: StageLog, summary: dict,
                progress: bool = True):
     """Pairs, matching, filtering, quantization, database, verification and mapping; returns the
     models COLMAP built, best first, the database path and each image's quarter turns that make it
-    upright (`dfsfm.sfm.orientation`; empty for SIFT) (the `summary` is filled in)."""
+    upright (`dfsfm.sfm.orientation`; empty for SIFT) (the `summary` is filled in). `cfg` gives the
+    matcher, the pair selection and the run's seed and threads; the stages' options come checked in
+    `settings` (`validate_config`)."""
     from . import colmap
     from .quantization import build_keypoints, quantize_matches
 
-    cameras, image_camera, focal_sources = build_cameras(cfg, images)
+    camera, verification, mapping = settings.camera, settings.verification, settings.mapping
+    cameras, image_camera, focal_sources = build_cameras(camera, images)
     summary["cameras"] = {"count": len(cameras), "mode": focal_sources.pop("mode"),
                           "focal_sources": focal_sources}
     image_ids = {name: k + 1 for k, name in enumerate(images.names)}
@@ -263,7 +255,7 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
     turns: dict[str, int] = {}
 
     if matcher_name == "sift":
-        ransac_px = pixel_threshold(cfg.verification.ransac_max_error, cell, "verification.ransac_max_error")
+        ransac_px = verification.max_error_px(cell)
         with stages.stage("matching"):
             pairs_mode = cfg.pairs.get("_target_", "").rsplit(".", 1)[-1]
             colmap.sift_database(db_path, images.image_dir, images.names, summary["cameras"]["mode"] == "single",
@@ -275,21 +267,22 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
             selector = instantiate(cfg.pairs)
             pairs = selector(images.names, images.load)
         summary["pairs"] = len(pairs)
-        orientation, turns = orientation_stage(cfg, images.names, images, pairs, stages, summary, progress)
+        orientation, turns = orientation_stage(settings.orientation, images.names, images, pairs, stages, summary,
+                                               progress)
         with stages.stage("matching"):
             raw, backward, matcher = match_pairs(cfg, images, pairs, out, progress,
-                                                 both_ways=bool(cfg.filters.mutual), orientation=orientation)
+                                                 both_ways=settings.filters.mutual, orientation=orientation)
             matcher_name = matcher.name
         with stages.stage("filtering"):
-            filtered, removed = filter_matches(cfg, images, raw, backward)
+            filtered, removed = filter_matches(settings.filters, images, raw, backward)
         with stages.stage("quantization"):
             # detector keypoints already repeat across views: they get their own cell (default 0)
-            r = cfg.quantization.detector_r if matcher.detector_based else cfg.quantization.r
+            r = settings.quantization.cell(matcher.detector_based)
             q = {p: quantize_matches(m, r, size0=images.sizes[p[0]], size1=images.sizes[p[1]])
                  for p, m in filtered.items()}
             keypoints, index_matches = build_keypoints(q, r)
         cell = r
-        ransac_px = pixel_threshold(cfg.verification.ransac_max_error, cell, "verification.ransac_max_error")
+        ransac_px = verification.max_error_px(cell)
         n_raw = int(sum(len(m) for m in raw.values()))
         n_q = int(sum(len(m) for m in index_matches.values()))
         kp_counts = [len(keypoints.get(n, ())) for n in images.names]
@@ -301,48 +294,48 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
                 {image_ids[n]: keypoints.get(n, np.zeros((0, 2))) for n in images.names},
                 {(image_ids[a], image_ids[b]): m for (a, b), m in index_matches.items()})
         with stages.stage("verification"):
-            failed = colmap.verify_matches(db_path, pairs, ransac_px, cfg.verification.min_num_inliers,
-                                           cfg.verification.min_inlier_ratio, seed=cfg.seed,
+            failed = colmap.verify_matches(db_path, pairs, ransac_px, verification.min_num_inliers,
+                                           verification.min_inlier_ratio, seed=cfg.seed,
                                            num_threads=thread_count(cfg.num_threads), progress=progress,
-                                           max_num_trials=cfg.verification.max_num_trials,
-                                           shared_focal=cfg.verification.get("shared_focal", True))
+                                           max_num_trials=verification.max_num_trials,
+                                           shared_focal=verification.shared_focal)
             for a, b, why in failed:
                 log.warning("verification of (%s, %s) failed, the pair is left out: %s", a, b, why)
             summary["verification_failed"] = [[a, b, why] for a, b, why in failed]
-        if cfg.verification.weak_pair_min_inlier_ratio > 0:
-            weak = colmap.prune_weak_pairs(db_path, cfg.verification.keep_top_k,
-                                           cfg.verification.weak_pair_min_inlier_ratio)
+        if verification.weak_pair_min_inlier_ratio > 0:
+            weak = colmap.prune_weak_pairs(db_path, verification.keep_top_k,
+                                           verification.weak_pair_min_inlier_ratio)
             summary["weak_pairs_removed"] = len(weak)
             if weak:
                 log.info("verification: %d weak pairs removed (inlier ratio < %g and not among both images' %d "
-                         "strongest)", len(weak), cfg.verification.weak_pair_min_inlier_ratio,
-                         cfg.verification.keep_top_k)
+                         "strongest)", len(weak), verification.weak_pair_min_inlier_ratio,
+                         verification.keep_top_k)
     verified = colmap.verified_pair_counts(db_path)
     summary["verified_pairs"] = len(verified)
-    mapping_px = pixel_threshold(cfg.mapping.max_error, cell, "mapping.max_error")
+    mapping_px = mapping.max_error_px(cell)
     distortion = summary["cameras"]["distortion"] = {
-        "mode": distortion_mode(cfg),
-        "mapping": distortion_choice(cfg, colmap.verified_observations(db_path), "mapping", quantized=cell > 0)}
+        "mode": distortion_mode(camera),
+        "mapping": distortion_choice(camera, colmap.verified_observations(db_path), "mapping", quantized=cell > 0)}
     summary["thresholds_px"] = {"quantization_r": cell, "verification": ransac_px,
-                                "mapping": None if cfg.mapping.mapper == "global" else mapping_px}  # GLOMAP: its own
+                                "mapping": None if mapping.mapper == "global" else mapping_px}  # GLOMAP: its own
 
     rejected: list[str] = []  # degenerate models, described
     with stages.stage("mapping"):
         models_dir = Path(tempfile.mkdtemp(prefix=".models-", dir=out))
         try:
-            if cfg.mapping.mapper == "incremental":
+            if mapping.mapper == "incremental":
                 # a model that leaves images out is retried with other seeds (initial pair and
                 # RANSAC choices differ); the attempt whose largest model ranks best is kept
                 def rank(found):  # of an attempt: its best model's
                     return min(map(_model_rank, found.values()))
 
                 models, attempts = {}, 0
-                for attempts in range(1, int(cfg.mapping.attempts) + 1):
+                for attempts in range(1, mapping.attempts + 1):
                     opts = colmap.incremental_options(
-                        mapping_px, cfg.mapping.min_num_matches,
-                        refine_intrinsics=not cfg.camera.known_intrinsics, num_threads=cfg.num_threads,
-                        seed=int(cfg.seed) + attempts - 1, min_model_size=cfg.mapping.min_model_size,
-                        init_min_tri_angle=cfg.mapping.init_min_tri_angle,
+                        mapping_px, mapping.min_num_matches,
+                        refine_intrinsics=not camera.known_intrinsics, num_threads=cfg.num_threads,
+                        seed=int(cfg.seed) + attempts - 1, min_model_size=mapping.min_model_size,
+                        init_min_tri_angle=mapping.init_min_tri_angle,
                         refine_distortion=distortion["mapping"]["refined"])
                     try:
                         found = colmap.map_incremental(db_path, images.image_dir, models_dir / str(attempts),
@@ -356,12 +349,13 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
                     if models and max(m.num_reg_images() for m in models.values()) == len(images.names):
                         break
                 summary["mapping_attempts"] = attempts
-                if cfg.mapping.get("fallback", "none") == "global" and (
+                if mapping.fallback == "global" and (
                         not models or max(m.num_reg_images() for m in models.values()) < len(images.names)):
-                    models = _global_fallback(cfg, db_path, images, models_dir, models, rejected,
+                    models = _global_fallback(cfg, settings, db_path, images, models_dir, models, rejected,
                                               distortion["mapping"]["refined"], summary)
-            elif cfg.mapping.mapper == "global":
-                models = _global_models(cfg, db_path, images, models_dir, distortion["mapping"]["refined"], rejected)
+            elif mapping.mapper == "global":
+                models = _global_models(cfg, mapping, db_path, images, models_dir, distortion["mapping"]["refined"],
+                                        rejected)
             else:  # known_poses: triangulate the verified matches with the scene's poses held fixed
                 rec = colmap.reconstruction_from_poses(
                     {cid: cam for cid, (cam, _) in cameras.items()},
@@ -381,9 +375,9 @@ def coarse_sfm(cfg: DictConfig, images: ImageSet, out: Path, stages: StageLog, s
             why += f"; rejected as degenerate: {'; '.join(rejected[:3])}"
         _atomic_write_json(out / "summary.json", {**summary, "stages": stages.stages, "error": why})
         raise SfMError(f"no model could be built from {len(images.names)} images: {why} "
-                       f"(mapping.min_num_matches={cfg.mapping.min_num_matches}, "
+                       f"(mapping.min_num_matches={mapping.min_num_matches}, "
                        f"verification.ransac_max_error={ransac_px:g} px, "
-                       f"verification.min_inlier_ratio={cfg.verification.min_inlier_ratio})")
+                       f"verification.min_inlier_ratio={verification.min_inlier_ratio})")
     summary["matcher"] = matcher_name
     return sorted(models.values(), key=_model_rank), db_path, turns
 
@@ -398,10 +392,10 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
     """
     from . import colmap
 
-    validate_config(cfg)
-    known_poses = cfg.mapping.mapper == "known_poses"
-    if known_poses and not cfg.camera.known_intrinsics:
-        cfg = OmegaConf.merge(cfg, {"camera": {"known_intrinsics": True}})  # known poses come with K
+    settings = validate_config(cfg)
+    known_poses = settings.mapping.mapper == "known_poses"
+    if known_poses and not cfg.camera.known_intrinsics:  # known poses come with K (settings.camera has it too)
+        cfg = OmegaConf.merge(cfg, {"camera": {"known_intrinsics": True}})
     colmap.set_log_level(bool(cfg.verbose))
     out = Path(str(cfg.output)).expanduser()
     try:
@@ -426,7 +420,7 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
                             lock.stale_owner.get("started"))
             if previous is not None:
                 log.info("output %s: the previous run's results were moved to %s", out, previous)
-            return _run_sfm(cfg, out, known_poses, progress)
+            return _run_sfm(cfg, settings, out, known_poses, progress)
         finally:
             logging.getLogger().removeHandler(handler)
             handler.close()
@@ -455,14 +449,14 @@ def set_aside_previous(out: Path, keep=()) -> Path | None:
     return previous
 
 
-def _run_sfm(cfg: DictConfig, out: Path, known_poses: bool, progress: bool) -> dict:
+def _run_sfm(cfg: DictConfig, run_settings: RunSettings, out: Path, known_poses: bool, progress: bool) -> dict:
     from . import colmap
-    from .refinement import FeatureMemo, RefinementError, RefineSettings, load_configured_refiner, run_refinement
+    from .refinement import FeatureMemo, RefinementError, load_configured_refiner, run_refinement
     from .console import gt_comparison
 
     stages = StageLog()
     summary: dict = {"output": str(out)}
-    settings = RefineSettings.from_config(cfg.refine)
+    settings, camera = run_settings.refine, run_settings.camera
     net = None
     if settings.iterations and settings.refiner != "none":
         try:  # before the long stages: a missing checkpoint fails at once
@@ -471,7 +465,8 @@ def _run_sfm(cfg: DictConfig, out: Path, known_poses: bool, progress: bool) -> d
             raise SfMError(str(e)) from e
 
     with stages.stage("inputs"):
-        images = resolve_inputs(cfg, progress)
+        images = resolve_inputs(run_settings.inputs, progress, known_intrinsics=camera.known_intrinsics,
+                                known_poses=known_poses)
     summary["images"] = {"total": len(images.names), "folder": str(images.image_dir),
                          "skipped": [{"name": n, "reason": why} for n, why in images.skipped.items()]}
     log.info("%d images in %s", len(images.names), images.image_dir)
@@ -481,10 +476,11 @@ def _run_sfm(cfg: DictConfig, out: Path, known_poses: bool, progress: bool) -> d
         summary.update({"mode": "refine_model", "matcher": "input model", "pairs": 0, "verified_pairs": 0,
                         "cameras": {"count": len(ranked[0].cameras), "mode": "input model"}})
         # the refiner compares upright patches, as in the full pipeline
-        _, turns = orientation_stage(cfg, [ranked[0].images[i].name for i in ranked[0].reg_image_ids()], images,
-                                     covisible_pairs(ranked[0]), stages, summary, progress)
+        names = [ranked[0].images[i].name for i in ranked[0].reg_image_ids()]
+        _, turns = orientation_stage(run_settings.orientation, names, images, covisible_pairs(ranked[0]), stages,
+                                     summary, progress)
     else:
-        ranked, db_path, turns = coarse_sfm(cfg, images, out, stages, summary, progress)
+        ranked, db_path, turns = coarse_sfm(cfg, run_settings, images, out, stages, summary, progress)
         summary["mode"] = "known_poses" if known_poses else "full"
     coarse = ranked[0]
     colmap.replace_model(coarse, out / "coarse")
@@ -499,8 +495,8 @@ def _run_sfm(cfg: DictConfig, out: Path, known_poses: bool, progress: bool) -> d
     if gt is not None:
         summary["ground_truth_coarse"] = gt
 
-    distortion = summary["cameras"].setdefault("distortion", {"mode": distortion_mode(cfg)})
-    distortion["refinement"] = distortion_choice(cfg, colmap.model_observations(coarse))
+    distortion = summary["cameras"].setdefault("distortion", {"mode": distortion_mode(camera)})
+    distortion["refinement"] = distortion_choice(camera, colmap.model_observations(coarse))
     final = coarse
     memo = FeatureMemo(settings.feature_memory_mb << 20, settings.precision)  # the refiner's features, once per run
     uncertainty: list[dict] = []  # the refiner's per-observation uncertainty, per iteration
@@ -508,11 +504,11 @@ def _run_sfm(cfg: DictConfig, out: Path, known_poses: bool, progress: bool) -> d
         rec = colmap.read_reconstruction(out / "coarse")
         try:
             history = run_refinement(rec, settings, net, images.load, db_path, out, stages,
-                                     fix_poses=known_poses, fix_intrinsics=bool(cfg.camera.known_intrinsics),
+                                     fix_poses=known_poses, fix_intrinsics=camera.known_intrinsics,
                                      refine_distortion=distortion["refinement"]["refined"],
                                      seed=int(cfg.seed), num_threads=int(cfg.num_threads), progress=progress,
                                      turns=turns, feature_memo=memo,
-                                     principal_point=PrincipalPointSettings.from_config(cfg.camera),
+                                     principal_point=camera.principal_point,
                                      uncertainty=uncertainty)
             if history[-1].get("stopped"):  # a later iteration emptied the model: keep the last that did not
                 rec = colmap.read_reconstruction(out / f"refined_iter{history[-1]['iteration']}")
@@ -546,14 +542,14 @@ def _run_sfm(cfg: DictConfig, out: Path, known_poses: bool, progress: bool) -> d
     registered = {final.images[i].name for i in final.reg_image_ids()}
     summary["final_model"] = "refined" if settings.iterations else "coarse"
     summary["unregistered"] = [n for n in images.names if n not in registered]
-    summary["warnings"] = focal_warnings(final, cfg.camera.plausible_focal_ratio)
+    summary["warnings"] = focal_warnings(final, camera.plausible_focal_ratio)
     with stages.stage("checks"):  # the final model against its evidence, its cameras as its last stage had them
-        from .evidence import CheckSettings, model_evidence
+        from .evidence import model_evidence
 
         last = summary["refinement"][-1] if settings.iterations else {}
         free_k = distortion.get("refinement" if settings.iterations else "mapping", {}).get("refined", True)
         summary["evidence"], found = model_evidence(
-            final, db_path, CheckSettings.from_config(cfg.get("checks")), bool(cfg.camera.known_intrinsics),
+            final, db_path, run_settings.checks, camera.known_intrinsics,
             refine_principal_point=bool(last.get("principal_point", {}).get("refined", False)),
             refine_distortion=bool(free_k), num_threads=int(cfg.num_threads))
     summary["warnings"] += found
@@ -584,18 +580,17 @@ def _finish(cfg: DictConfig, out: Path, summary: dict, images: ImageSet, net=Non
     _atomic_write_json(out / "summary.json", summary)
 
 
-def orientation_stage(cfg: DictConfig, names: list[str], images: ImageSet, pairs, stages: StageLog, summary: dict,
-                      progress: bool):
+def orientation_stage(settings: OrientationSettings, names: list[str], images: ImageSet, pairs, stages: StageLog,
+                      summary: dict, progress: bool):
     """The orientation stage: each image's quarter turn from `pairs` (`dfsfm.sfm.orientation`,
-    `cfg.orientation`); returns the estimate and the turned images' quarter turns (name -> k != 0),
+    `orientation` settings); returns the estimate and the turned images' quarter turns (name -> k != 0),
     recorded in `summary["orientation"]`."""
-    from .orientation import OrientationSettings, estimate_rotations
+    from .orientation import estimate_rotations
 
     with stages.stage("orientation"):
-        orientation = estimate_rotations(names, images.load, pairs, OrientationSettings.from_config(cfg.orientation),
-                                         progress)
+        orientation = estimate_rotations(names, images.load, pairs, settings, progress)
     turns = {n: r for n, r in orientation.rotations.items() if r}
-    summary["orientation"] = {"mode": cfg.orientation.mode, "turned_deg": {n: 90 * r for n, r in turns.items()}}
+    summary["orientation"] = {"mode": settings.mode, "turned_deg": {n: 90 * r for n, r in turns.items()}}
     return orientation, turns
 
 
@@ -659,33 +654,34 @@ def _without_degenerate(models: dict, rejected: list[str]) -> dict:
     return kept
 
 
-def _global_models(cfg: DictConfig, db_path: Path, images: ImageSet, out_dir: Path, refine_distortion: bool,
-                   rejected: list[str], what: str = "") -> dict:
+def _global_models(cfg: DictConfig, mapping: MappingSettings, db_path: Path, images: ImageSet, out_dir: Path,
+                   refine_distortion: bool, rejected: list[str], what: str = "") -> dict:
     """The global mapper's models of the database's verified pairs, degenerate ones left out
     (described in `rejected`); {} where pycolmap fails on the data (logged)."""
     from . import colmap
 
     try:
         found = colmap.map_global(db_path, images.image_dir, out_dir, cfg.num_threads, cfg.seed,
-                                  cfg.mapping.min_num_matches, refine_distortion=refine_distortion)
+                                  mapping.min_num_matches, refine_distortion=refine_distortion)
     except RuntimeError as e:
         log.warning("global mapping%s failed: %s", what, error_line(e))
         found = {}
     return _without_degenerate(found, rejected)
 
 
-def _global_fallback(cfg: DictConfig, db_path: Path, images: ImageSet, models_dir: Path, models: dict,
-                     rejected: list[str], refine_distortion: bool, summary: dict) -> dict:
+def _global_fallback(cfg: DictConfig, settings: RunSettings, db_path: Path, images: ImageSet, models_dir: Path,
+                     models: dict, rejected: list[str], refine_distortion: bool, summary: dict) -> dict:
     """The incremental mapper left images out (texture-poor rings break into pieces whose tracks
     do not connect): build the global mapper's model of the same verified pairs (rotation
     averaging needs pairs, not tracks) and keep it when it registers more images and its epipolar
     geometry explains at least `checks.min_explained_pairs` of the verified pairs of its images (a
     model built on a symmetric object's wrong pairs explains few). Records the comparison in
     `summary["mapping_fallback"]`."""
-    from .evidence import CheckSettings, verified_pair_agreement
+    from .evidence import verified_pair_agreement
 
-    checks = CheckSettings.from_config(cfg.get("checks"))
-    found = _global_models(cfg, db_path, images, models_dir / "global", refine_distortion, rejected, " (fallback)")
+    checks = settings.checks
+    found = _global_models(cfg, settings.mapping, db_path, images, models_dir / "global", refine_distortion, rejected,
+                           " (fallback)")
     before = max((m.num_reg_images() for m in models.values()), default=0)
     record = {"incremental_registered": before, "global_registered": 0, "explained_share": None, "kept": False}
     if found:
