@@ -20,6 +20,8 @@ benchmark:
   auc_thresholds: [1, 3, 5, 10, 20]   # degrees
   only: null                    # a scene / bag id (or list) to run alone, e.g. to split scenes over launcher jobs
   plots: true                   # auc_vs_threshold.png (matplotlib, Agg backend)
+  pair_recall: []               # retrieval top_k values, e.g. [10, 20]: the share of the pairs each final model
+                                # uses that retrieval pairs would keep (summary.md; for runs with exhaustive pairs)
 
 hydra:
   searchpath:

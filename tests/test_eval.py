@@ -28,7 +28,7 @@ def eval_config(overrides):
 def tiny(tmp_path_factory):
     base = tmp_path_factory.mktemp("eval")
     overrides = TINY + [f"dataset.cache_dir={base}/scenes", f"benchmark.runs_dir={base}/runs",
-                        f"output={base}/report"]
+                        f"output={base}/report", "benchmark.pair_recall=[1,4]"]
     results = evaluate(eval_config(overrides), progress=False)
     return base, overrides, results
 
@@ -68,6 +68,11 @@ def test_evaluate_tiny_synthetic(tiny):
     assert [b["quantiles"][0] for b in bins] == [0.0, 0.5, 0.75, 0.9, 0.95]
     assert sum(b["observations"] for b in bins) == unc[0]["observations"] > 0
     assert bins[-1]["median_error_px"] > bins[0]["median_error_px"]
+    # retrieval pairs against the pairs the model uses: all 4 neighbours select every pair
+    pr = row["pair_recall"]
+    assert pr["images"] == 5 and pr["used_pairs"] > 0
+    assert pr["top_k"][4] == {"recall": 1.0, "selected": 1.0, "missed": []}
+    assert pr["top_k"][1]["selected"] < 1.0 and 0 <= pr["top_k"][1]["recall"] <= 1.0
     report = base / "report"
     scene = json.loads((report / "scenes" / "dfsfm" / "textured.json").read_text())
     assert scene["auc"] == auc and scene["run_dir"] == row["run_dir"]
@@ -76,6 +81,7 @@ def test_evaluate_tiny_synthetic(tiny):
     assert "per refinement iteration" in md and "| dfsfm | 2 |" in md
     assert "tracks against true depth" in md and "| textured | dfsfm | 2 |" in md
     assert "triangulated with the true cameras" in md
+    assert "retrieval pairs" in md and "| dfsfm | **all** |" in md
     assert "refiner's uncertainty against the true error" in md and "| textured | dfsfm | 0 | 95-100 % |" in md
     assert (report / "auc_vs_iteration.png").stat().st_size > 1000
     rows = list(csv.reader((report / "per_scene.csv").open()))

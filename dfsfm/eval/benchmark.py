@@ -42,6 +42,7 @@ from omegaconf import DictConfig, OmegaConf
 from ..data.files import atomic_write_text, file_sha1
 from ..sfm.pipeline import SfMError, run_sfm, validate_config
 from .datasets import DatasetError, EvalUnit, load_units, materialize
+from .pair_recall import run_pair_recall
 
 log = logging.getLogger("dfsfm")
 
@@ -292,6 +293,9 @@ def evaluate(cfg: DictConfig, progress: bool = True) -> dict:
 
     rows = []
     gt_cache: dict = {}
+    recall_ks = [int(k) for k in (bench.get("pair_recall") or [])]
+    if any(k < 1 for k in recall_ks):
+        raise EvalError(f"benchmark.pair_recall={recall_ks} must be retrieval top_k values >= 1")
     for unit in units:
         for name, scfg in sfm_cfgs.items():
             key = run_key(scfg, unit)
@@ -299,6 +303,8 @@ def evaluate(cfg: DictConfig, progress: bool = True) -> dict:
             log.info("%s / %s -> %s", name, unit.id, run_dir)
             result = run_unit(scfg, unit, run_dir, key, progress)
             m = unit_metrics(unit, result, auc_thresholds, gt_cache)
+            if recall_ks and result.status == "ok":
+                m["pair_recall"] = run_pair_recall(run_dir, result.summary, unit.image_paths, recall_ks)
             m.update({"method": name, "id": unit.id, "run_dir": str(run_dir), "key": key,
                       "cached": result.cached})
             out = report_dir / "scenes" / _safe(name) / f"{unit.id}.json"

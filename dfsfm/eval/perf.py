@@ -151,6 +151,9 @@ def _row(scene: dict, method: str, repeat: int, cfg: DictConfig, run: Path, prog
     row["ba_bytes_per_observation"] = max((h["ba_peak_bytes_per_observation"] for h in hist
                                            if "ba_peak_bytes_per_observation" in h), default=None)
     row["observations"] = (summary.get("coarse") or {}).get("observations")
+    features = summary.get("refiner_features") or {}
+    row["feature_computations_per_image"] = features.get("max_computed_per_image")
+    row["feature_store_reads"] = features.get("read_from_store")
     return row
 
 
@@ -193,21 +196,26 @@ def summarize(rows: list[dict], methods: list[str]) -> list[dict]:
             entry["ba_ms_per_1000_obs"] = 1000 * ba / (obs / 1000) if obs and ba else None
             entry["ba_bytes_per_obs"] = _median([r.get("ba_bytes_per_observation") for r in b])
             entry["peak_memory_mb"] = _median([r["peak_memory_mb"] for r in b])
+            entry["refinement_peak_memory_mb"] = _median([r.get("refinement_peak_memory_mb") for r in b])
+            entry["feature_computations_per_image"] = max((r.get("feature_computations_per_image") or 0 for r in b),
+                                                          default=None)
             entry["registered"] = b[0]["registered"]
         out.append(entry)
     return out
 
 
 def growth(rows: list[dict], methods: list[str]) -> dict:
-    """How each stage of the first method grows over the synthetic series (exhaustive pairs): the
-    exponent b of seconds ~ a * views^b (least squares in log-log), and refinement seconds against
-    refined observations."""
+    """How each stage of the first method grows over the synthetic series (exhaustive pairs when
+    the series has them, else its first pairs mode): the exponent b of seconds ~ a * views^b (least
+    squares in log-log), and refinement seconds against refined observations."""
     base = methods[0]
-    series = [r for r in rows if r["method"] == base and r["status"] == "ok" and r["scene"].startswith("synthetic")
-              and r["pairs_mode"] == "exhaustive"]
+    series = [r for r in rows if r["method"] == base and r["status"] == "ok" and r["scene"].startswith("synthetic")]
+    modes = list(dict.fromkeys(r["pairs_mode"] for r in series))
+    mode = "exhaustive" if "exhaustive" in modes else (modes[0] if modes else None)
+    series = [r for r in series if r["pairs_mode"] == mode]
     if len({r["views"] for r in series}) < 2:
         return {}
-    fits = {}
+    fits = {"pairs": mode}
     stages = sorted({k for r in series for k in r["stages"]})
     for stage in stages + ["wall_seconds"]:
         pts = [(r["views"], r["wall_seconds"] if stage == "wall_seconds" else r["stages"].get(stage)) for r in series]
@@ -233,7 +241,8 @@ def perf_markdown(result: dict, methods: list[str]) -> str:
     base, ref = methods[0], methods[-1]
     head = (["scene", "views", "pairs"] + [f"{m} s" for m in methods]
             + [f"{base}/{ref}", f"coarse/{ref}", "matching pairs/s", "refined obs", "refiner obs/s",
-               "refinement obs/s", "BA ms/1000 obs", "BA B/obs", "peak MB"])
+               "refinement obs/s", "BA ms/1000 obs", "BA B/obs", "features / image", "refinement peak MB",
+               "peak MB"])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for e in result["table"]:
         cells = [e["scene"], str(e["views"]), e["pairs_mode"]] + [
@@ -241,7 +250,8 @@ def perf_markdown(result: dict, methods: list[str]) -> str:
         cells += [_fmt(e.get("ratio"), 2), _fmt(e.get("coarse_ratio"), 2), _fmt(e.get("matching_pairs_per_s"), 2),
                   _fmt(e.get("refined_observations")), _fmt(e.get("refiner_obs_per_s"), 0),
                   _fmt(e.get("refinement_obs_per_s"), 0), _fmt(e.get("ba_ms_per_1000_obs"), 0),
-                  _fmt(e.get("ba_bytes_per_obs"), 0), _fmt(e.get("peak_memory_mb"), 0)]
+                  _fmt(e.get("ba_bytes_per_obs"), 0), _fmt(e.get("feature_computations_per_image")),
+                  _fmt(e.get("refinement_peak_memory_mb"), 0), _fmt(e.get("peak_memory_mb"), 0)]
         lines.append("| " + " | ".join(cells) + " |")
     m = result["machine"]
     lines += ["", f"machine: {m['cpu']}, {m['cores']} cores, torch {m['torch']} with {m['torch_threads']} "
@@ -261,12 +271,13 @@ def write_perf(result: dict, folder: Path) -> dict:
     w = csv.writer(buf)
     w.writerow(["scene", "views", "pairs_mode", "method", "repeat", "status", "wall_seconds", "coarse_seconds",
                 "refinement_seconds", "peak_memory_mb", "pairs", "registered", "observations", "refined_observations",
-                "ba_bytes_per_observation"]
+                "ba_bytes_per_observation", "feature_computations_per_image"]
                + [f"stage_{s}" for s in stage_names] + [f"refinement_{p}" for p in part_names])
     for r in result["rows"]:
         w.writerow([r["scene"], r["views"], r["pairs_mode"], r["method"], r["repeat"], r["status"], r["wall_seconds"],
                     r["coarse_seconds"], r["refinement_seconds"], r["peak_memory_mb"], r["pairs"], r["registered"],
-                    r["observations"], r["refined_observations"], r.get("ba_bytes_per_observation")]
+                    r["observations"], r["refined_observations"], r.get("ba_bytes_per_observation"),
+                    r.get("feature_computations_per_image")]
                    + [r["stages"].get(s) for s in stage_names] + [r["refinement_parts"].get(p) for p in part_names])
     for name, text in (("perf.csv", buf.getvalue()), ("perf.md", perf_markdown(result, methods)),
                        ("perf.json", json.dumps({k: v for k, v in result.items() if k != "files"}, indent=2))):

@@ -310,6 +310,12 @@ def write_report(results: dict, folder: Path, plots: bool = True, html: bool = T
     if unc:
         md += ("\n## the refiner's uncertainty against the true error of its query observations (by sigma "
                "quantile)\n\n" + markdown(unc) + "\n")
+    from .pair_recall import recall_table
+
+    pairs = recall_table(results)
+    if pairs:
+        md += ("\n## retrieval pairs: the share of the pairs each model uses (>= 15 shared points) that "
+               "retrieval top k selects, and the share of all pairs it selects\n\n" + markdown(pairs) + "\n")
     for name, text in (("summary.md", md), ("summary.csv", _csv(summ)), ("per_scene.csv", per_unit_csv(results))):
         atomic_write_text(folder / name, text)
         files[name] = str(folder / name)

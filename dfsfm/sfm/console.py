@@ -111,6 +111,12 @@ def print_summary(summary: dict) -> None:
     for h in summary.get("refinement", []):
         lines.append(_model_line(f"refined {h['iteration'] + 1}", h)
                      + (f"  shift={h['median_keypoint_shift_px']:.2f} px" if "median_keypoint_shift_px" in h else ""))
+    f = summary.get("refiner_features")
+    if f and f.get("images"):
+        once = "each computed once" if f["max_computed_per_image"] <= 1 else f"computed {f['computed']} times"
+        lines.append(f"features    {f['images']} images, {once}"
+                     + (f", {f['read_from_store']} read back from the store ({f['store_mb'] / 1024:.1f} GB)"
+                        if f.get("store") else ", no store"))
     pp = [h["principal_point"] for h in summary.get("refinement", []) if "principal_point" in h]
     if pp and pp[-1]["mode"] != "fixed":
         lines.append("principal  " + _principal_point(pp[-1]))

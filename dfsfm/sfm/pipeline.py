@@ -108,6 +108,12 @@ def _atomic_write_json(path: Path, data: dict) -> None:
     atomic_write_text(path, json.dumps(data, indent=2))
 
 
+def cache_folder(cfg: DictConfig, out: Path) -> Path:
+    """The run's cache: `match_cache` when given (shared by runs on the same images), else
+    `<output>/cache`. It holds the matches and the refiner's features (`refiner_features/`)."""
+    return Path(str(cfg.match_cache)).expanduser() if cfg.get("match_cache") else out / "cache"
+
+
 def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]], out: Path,
                 progress: bool = True, both_ways: bool = False, orientation=None):
     """Run the matcher on every pair not in the cache.
@@ -122,7 +128,7 @@ def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]],
     from .orientation import rotate_image, unrotate_points
 
     matcher = instantiate(cfg.matcher)
-    cache_dir = Path(str(cfg.match_cache)).expanduser() if cfg.get("match_cache") else out / "cache"
+    cache_dir = cache_folder(cfg, out)
     cache_dir.mkdir(parents=True, exist_ok=True)
     image = images.load
 
@@ -498,7 +504,9 @@ def _run_sfm(cfg: DictConfig, run_settings: RunSettings, out: Path, known_poses:
     distortion = summary["cameras"].setdefault("distortion", {"mode": distortion_mode(camera)})
     distortion["refinement"] = distortion_choice(camera, colmap.model_observations(coarse))
     final = coarse
-    memo = FeatureMemo(settings.feature_memory_mb << 20, settings.precision)  # the refiner's features, once per run
+    # the refiner's features, once per run (and per rerun on the same images, with the store)
+    memo = FeatureMemo(settings.feature_memory_mb << 20, settings.precision,
+                       store=cache_folder(cfg, out) / "refiner_features" if settings.feature_store else None)
     uncertainty: list[dict] = []  # the refiner's per-observation uncertainty, per iteration
     if settings.iterations:
         rec = colmap.read_reconstruction(out / "coarse")
@@ -524,6 +532,7 @@ def _run_sfm(cfg: DictConfig, run_settings: RunSettings, out: Path, known_poses:
             _finish(cfg, out, summary, images)
             raise SfMError(f"{why}; the coarse model ({stats['registered_images']} images, {stats['points']} "
                            f"points) is in {out / 'coarse'}") from e
+        summary["refiner_features"] = memo.report()
         for h in history:
             if scene_root is not None:
                 h["ground_truth"] = gt_comparison(out / f"refined_iter{h['iteration']}", scene_root)
