@@ -335,7 +335,9 @@ def test_refinement_holds_the_distortion_it_is_told_to(scene, coarse, random_ckp
                                                                     "refine.max_views": 2,
                                                                     "refine.reference": "random"},
                                       {"refine.transformer": False, "refine.precision": "bfloat16"},
-                                      {"refine.refiner": "ncc", "refine.feature_memory_mb": 0}])
+                                      {"refine.refiner": "ncc", "refine.feature_memory_mb": 0},
+                                      {"refine.refiner": "ncc", "refine.feature_memory_mb": 0,
+                                       "refine.feature_store": False}])
 def test_ablation_switches_run(scene, coarse, random_ckpt, tmp_path, ablation, caplog):
     summary = refine_existing(scene, coarse, tmp_path / "ablation",
                               **{"refine.iterations": 1, "refine.ckpt": str(random_ckpt), **ablation})
@@ -347,9 +349,17 @@ def test_ablation_switches_run(scene, coarse, random_ckpt, tmp_path, ablation, c
         assert h["refined_observations"] > 100 and h["median_keypoint_shift_px"] > 0
     if ablation.get("refine.topology") is False:
         assert h["ta_added_observations"] == 0
-    # feature maps that do not fit the memory are computed again, and the run says so
+    # feature maps that do not fit the memory are read back from the store; without it they are
+    # computed again, and the run says so
     too_small = "do not all fit in refine.feature_memory_mb=0" in caplog.text
-    assert too_small == (ablation.get("refine.feature_memory_mb") == 0 and ablation.get("refine.refiner") is not False)
+    assert too_small == (ablation.get("refine.feature_memory_mb") == 0 and ablation.get("refine.feature_store") is False)
+    if ablation.get("refine.refiner") is not False:
+        features = summary["refiner_features"]
+        assert features["images"] == 8 and features["computed"] >= 8
+        if ablation.get("refine.feature_store", True):  # each image once, the store holding them
+            assert features["max_computed_per_image"] == 1 and features["store_mb"] > 0
+        else:
+            assert features["store"] is None
 
 
 def test_refine_an_existing_model_without_database(scene, coarse, random_ckpt, tmp_path, caplog):

@@ -466,7 +466,7 @@ def _run_sfm(cfg: DictConfig, run_settings: RunSettings, out: Path, known_poses:
     net = None
     if settings.iterations and settings.refiner != "none":
         try:  # before the long stages: a missing checkpoint fails at once
-            net = load_configured_refiner(cfg.refine)
+            net = load_configured_refiner(settings)
         except ValueError as e:
             raise SfMError(str(e)) from e
 

@@ -479,6 +479,11 @@ class RefineSettings:
     ba_function_tolerance: float = 1e-6
     max_sigma_ratio: float = 2.0  # 0: keep every refined observation, whatever its uncertainty
     feature_store: bool = True  # the features on disk under the match cache, computed once per image
+    ckpt: str | None = None  # the learned refiner's checkpoint (None: the shipped one)
+    ncc_template: int = 15  # refiner=ncc: the reference's template x template patch ...
+    ncc_radius: int = 7  # ... searched over each query's +-radius px
+    transformer: bool = True  # false: correlate the backbone features directly (ablation)
+    search: int | None = None  # the reference-location search width w (None: the checkpoint's)
 
     @classmethod
     def from_config(cls, r) -> "RefineSettings":
@@ -506,26 +511,28 @@ class RefineSettings:
                    bool(r.topology), float(r.max_error), float(r.min_tri_angle), int(r.ba_max_iterations),
                    resolve_device(str(r.device)), int(r.max_edge), int(r.chunk_observations), int(r.batch_tracks),
                    int(r.feature_memory_mb), str(r.precision), float(r.ba_function_tolerance),
-                   float(r.get("max_sigma_ratio", 2.0)), bool(r.get("feature_store", True)))
+                   float(r.get("max_sigma_ratio", 2.0)), bool(r.get("feature_store", True)),
+                   None if r.get("ckpt") is None else str(r.ckpt),
+                   int((r.get("ncc") or {}).get("template", 15)), int((r.get("ncc") or {}).get("radius", 7)),
+                   bool(r.get("transformer", True)), None if r.get("search") is None else int(r.search))
 
 
-def load_configured_refiner(r):
-    """The refiner of `cfg.refine`: the classical NCC alignment (`refine.refiner=ncc`, `refine.ncc`)
+def load_configured_refiner(settings: RefineSettings):
+    """The refiner of `settings`: the classical NCC alignment (`refine.refiner=ncc`, `refine.ncc`)
     or a learned checkpoint with the `transformer` and `search` ablation switches; None for
     `refine.refiner=none`."""
     from ..models.checkpoint import load_refiner
     from ..models.ncc import NCCRefiner
 
-    kind = refiner_kind(r.refiner)
-    if kind == "none":
+    if settings.refiner == "none":
         return None
-    if kind == "ncc":
-        return NCCRefiner(int(r.ncc.template), int(r.ncc.radius))
-    net = load_refiner(r.ckpt, option="refine.ckpt")
-    if not r.transformer:
+    if settings.refiner == "ncc":
+        return NCCRefiner(settings.ncc_template, settings.ncc_radius)
+    net = load_refiner(settings.ckpt, option="refine.ckpt")
+    if not settings.transformer:
         net.transformer = None  # correlate the backbone features directly
-    if r.search is not None:
-        set_search(net, r.search, "refine.search")
+    if settings.search is not None:
+        set_search(net, settings.search, "refine.search")
     return net
 
 
