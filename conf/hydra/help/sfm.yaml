@@ -23,7 +23,7 @@ template: |-
   Matching
     matcher=xfeat_star|loftr|eloftr|aliked_lightglue|disk_lightglue|sift   (conf/matcher/)
     matcher.weights=PATH     loftr, eloftr: a local checkpoint (required; nothing is downloaded)
-    pairs=exhaustive|sequential|retrieval|auto   the pairs matched: all, by name, by look, all up to 50 images
+    pairs=exhaustive|sequential|retrieval|auto   all, by name, by look; auto: all up to 50
     pairs.window=5           sequential: each image with the next 5 (natural name order)
     pairs.top_k=10           retrieval: neighbours per image by global descriptor
     quantization.r=8         grid cell in px; 0 keeps raw sub-pixel keypoints
