@@ -1,4 +1,5 @@
-"""Pair selection: counts, ordering, natural sort, retrieval of a near-duplicate, configs."""
+"""Pair selection: counts, ordering, natural sort, retrieval of a near-duplicate (mean, GeM, VLAD),
+the sparse-inlier pre-screen, configs."""
 
 from pathlib import Path
 
@@ -11,8 +12,9 @@ from PIL import Image
 from skimage import data
 
 from dfsfm.sfm.pairs import (AutoPairs, ExhaustivePairs, GlobalDescriptor, RetrievalPairs, SequentialPairs,
-                             exhaustive_pairs, folder_loader, global_descriptors, pairs_from_similarity,
-                             retrieval_pairs, sequential_pairs)
+                             SparseInliers, VLADDescriptors, exhaustive_pairs, folder_loader, global_descriptors,
+                             pairs_from_similarity, prescreen_pairs, retrieval_pairs, sequential_pairs,
+                             spherical_kmeans, vlad)
 
 CONF = Path(__file__).resolve().parents[1] / "conf" / "pairs"
 
@@ -129,7 +131,7 @@ def test_retrieval_from_files_and_selector(tmp_path, describe):
     paths = [tmp_path / n for n in names]
     by_path = retrieval_pairs(paths, top_k=2, describe=describe)
     assert (str(paths[0]), str(paths[6])) in by_path
-    selector = RetrievalPairs(top_k=2, resize_max=320)
+    selector = RetrievalPairs(top_k=2, resize_max=320, descriptor="mean", query_expansion=0)  # as `describe`
     by_name = selector(names, folder_loader(tmp_path))
     assert by_name == [(Path(a).name, Path(b).name) for a, b in by_path]
     assert selector(names[:1], folder_loader(tmp_path)) == []
@@ -174,3 +176,103 @@ def test_auto_pairs_are_exhaustive_up_to_the_threshold_then_retrieval():
         AutoPairs(max_exhaustive=1)
     auto = instantiate(OmegaConf.load(CONF / "auto.yaml"))
     assert isinstance(auto, AutoPairs) and auto.max_exhaustive >= 20
+    assert auto.retrieval.options["descriptor"] == "vlad" and auto.retrieval.prescreen_min_inliers == 0
+
+
+# ---- VLAD ----------------------------------------------------------------------------------------
+def test_spherical_kmeans_is_seeded_and_finds_separated_clusters():
+    rng = np.random.default_rng(3)
+    axes = np.eye(8, dtype=np.float32)[:3]
+    x = np.concatenate([a + 0.05 * rng.standard_normal((40, 8)).astype(np.float32) for a in axes])
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    c = spherical_kmeans(x, 3, seed=0)
+    assert c.shape == (3, 8) and c.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(c, axis=1), 1.0, atol=1e-5)
+    assert sorted(np.argmax(c @ axes.T, axis=1)) == [0, 1, 2]  # one centre per cluster
+    np.testing.assert_array_equal(c, spherical_kmeans(x, 3, seed=0))
+    assert spherical_kmeans(x[:2], 5).shape == (2, 8)  # k' = min(k, N)
+    assert spherical_kmeans(np.zeros((0, 8), np.float32), 4).shape == (0, 8)
+
+
+def test_vlad_normalisation():
+    centres = np.eye(4, dtype=np.float32)[:2]  # (2, 4)
+    local = np.array([[1, 0, 0, 0], [0.8, 0.6, 0, 0], [0, 0.6, 0.8, 0]], np.float32)
+    v = vlad(local, centres, power=1.0)
+    assert v.shape == (8,) and v.dtype == np.float32 and abs(np.linalg.norm(v) - 1) < 1e-6
+    # centre 0 gets the residuals of the first two, centre 1 the third's; each block is intra-normalised
+    r0 = (local[0] - centres[0]) + (local[1] - centres[0])
+    r1 = local[2] - centres[1]
+    expected = np.concatenate([r0 / np.linalg.norm(r0), r1 / np.linalg.norm(r1)]) / np.sqrt(2)
+    np.testing.assert_allclose(v, expected, atol=1e-6)
+    root = vlad(local, centres, power=0.5)
+    np.testing.assert_allclose(root, np.sign(expected) * np.sqrt(np.abs(expected)) /
+                               np.linalg.norm(np.sqrt(np.abs(expected))), atol=1e-6)
+    assert not vlad(np.zeros((0, 4), np.float32), centres).any()  # no local descriptor: zeros
+
+
+@pytest.fixture(scope="module")
+def vlad_describe():
+    return VLADDescriptors(resize_max=320, keypoints=512, centres=8)
+
+
+def test_vlad_descriptors_rank_the_near_duplicate_first_and_are_deterministic(vlad_describe):
+    images = scene_images()
+    desc = global_descriptors(images, vlad_describe)
+    assert desc.shape == (7, 8 * 64) and desc.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-5)
+    sim = desc @ desc.T
+    np.fill_diagonal(sim, -np.inf)
+    assert np.argmax(sim[0]) == 6 and np.argmax(sim[6]) == 0
+    again = VLADDescriptors(resize_max=320, keypoints=512, centres=8).describe(images)
+    np.testing.assert_array_equal(desc, again)  # a fresh instance: the same vocabulary and rows
+    pairs = retrieval_pairs(images, top_k=1, describe=vlad_describe)
+    assert ("0", "6") in pairs
+    assert vlad_describe.describe([]).shape == (0, 8 * 64)
+    with pytest.raises(ValueError, match="centres"):
+        VLADDescriptors(centres=0)
+
+
+@pytest.mark.parametrize("descriptor", ["vlad", "mean"])
+def test_retrieval_selector_descriptors(descriptor):
+    images = scene_images()
+    names = [f"view{i}.png" for i in range(len(images))]
+    loader = dict(zip(names, images)).__getitem__
+    selector = RetrievalPairs(top_k=1, descriptor=descriptor, resize_max=320, vlad_centres=8, vlad_keypoints=512)
+    assert ("view0.png", "view6.png") in selector(names, loader)
+    sim = selector.similarity(names, loader)
+    assert sim.shape == (7, 7) and np.allclose(np.diag(sim), 1.0, atol=1e-5)
+
+
+def test_retrieval_selector_options():
+    assert RetrievalPairs().options["descriptor"] == "vlad"
+    assert RetrievalPairs(pooling="gem").options["descriptor"] == "gem"  # the old option's name
+    with pytest.raises(ValueError, match="descriptor"):
+        RetrievalPairs(descriptor="netvlad")
+    with pytest.raises(ValueError, match="prescreen_min_inliers"):
+        RetrievalPairs(prescreen_min_inliers=-1)
+
+
+# ---- pre-screen ----------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def sparse_inliers():
+    return SparseInliers()
+
+
+def test_prescreen_keeps_overlapping_pairs_at_any_quarter_turn(sparse_inliers):
+    images = scene_images()
+    images = [images[0], images[1], images[3], images[6], np.ascontiguousarray(np.rot90(images[6], 1))]
+    names = ["a.png", "b.png", "c.png", "a_dup.png", "a_dup_turned.png"]
+    loader = dict(zip(names, images)).__getitem__
+    pairs = exhaustive_pairs(names)
+    counts = {p: sparse_inliers(*p, loader) for p in pairs}
+    overlapping = {("a.png", "a_dup.png"), ("a.png", "a_dup_turned.png"), ("a_dup.png", "a_dup_turned.png")}
+    low = min(counts[p] for p in overlapping)
+    high = max(v for p, v in counts.items() if p not in overlapping)
+    assert low > 3 * high  # the turned duplicate too: the best quarter turn counts
+    t = (low + high) // 2
+    kept = prescreen_pairs(pairs, loader, t, sparse_inliers)
+    assert kept == [p for p in pairs if p in overlapping]  # in their order
+    assert prescreen_pairs(pairs, loader, 0) == pairs  # 0: off
+    auto = AutoPairs(max_exhaustive=10, prescreen_min_inliers=t)
+    auto.retrieval._inliers = sparse_inliers
+    assert auto(names, loader) == kept and "pre-screened" in auto.last

@@ -1,8 +1,12 @@
 """How many of the image pairs a finished model rests on a cheaper pair selection would have kept
 (`benchmark.pair_recall`): the basis for choosing retrieval pairs on large collections.
 
-A model *uses* a pair when the two images share at least `min_shared` of its 3D points (the verified
-pairs that survived mapping and refinement). For each retrieval `top_k` the selection of
+A model *uses* a pair when the two images share at least `min_shared` of its 3D points; with
+`verified`, only such pairs that are also verified pairs of the run's database (two-view geometry
+with inliers, after the weak-pair pruning) count: a track through images a-b-c makes (a, c)
+covisible without a-c ever being matched, and on a large collection most covisible pairs are such
+(fox: 772 covisible, 347 of them verified). The study uses the verified ones, what a pair selection
+must keep; `run_pair_recall` (the benchmark's) keeps to covisibility unless told. For each retrieval `top_k` the selection of
 `dfsfm.sfm.pairs.RetrievalPairs` (by default the descriptor of `conf/pairs/retrieval.yaml`, VLAD;
 `options` are `RetrievalPairs`' own: ``descriptor``, ``resize_max``, ...) is computed on the run's
 images, and the recall is the share of the used pairs it contains; `selected` is its share of all
@@ -38,6 +42,31 @@ def used_pairs(rec, min_shared: int = 15) -> set[frozenset]:
     from ..sfm.pipeline import covisible_pairs
 
     return {frozenset(p) for p in covisible_pairs(rec, min_shared)}
+
+
+def verified_pairs(db_path: str | Path) -> set[frozenset]:
+    """The image-name pairs of a COLMAP database that have a two-view geometry with inliers."""
+    import pycolmap
+
+    with pycolmap.Database.open(str(db_path)) as db:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        ids, geoms = db.read_two_view_geometries()
+        return {frozenset(names[i] for i in pycolmap.pair_id_to_image_pair(pair_id))
+                for pair_id, g in zip(ids, geoms) if len(g.inlier_matches) > 0}
+
+
+def run_used_pairs(run_dir: Path, model: Path, min_shared: int = 15, verified: bool = False) -> set[frozenset] | None:
+    """`used_pairs` of `model` of the run `run_dir`; with `verified`, only its database's verified
+    ones (None: no database.db)."""
+    from ..sfm import colmap
+
+    used = used_pairs(colmap.read_reconstruction(model), min_shared)
+    if verified:
+        db = Path(run_dir) / "database.db"
+        if not db.is_file():
+            return None
+        used &= verified_pairs(db)
+    return used
 
 
 def _selector(options: dict | None) -> RetrievalPairs:
@@ -95,16 +124,14 @@ def prescreen_recall(image_paths: dict[str, Path], used: set[frozenset], thresho
 
 
 def run_pair_recall(run_dir: Path, summary: dict | None, image_paths: dict[str, Path], top_ks,
-                    min_shared: int = 15, options: dict | None = None) -> dict | None:
-    """`retrieval_recall` of the final model of a finished run (None when it has none)."""
-    from ..sfm import colmap
-
+                    min_shared: int = 15, options: dict | None = None, verified: bool = False) -> dict | None:
+    """`retrieval_recall` of the final model of a finished run (None when it has none, or with
+    `verified` no database); `options`: `RetrievalPairs`' (default: its defaults, retrieval.yaml's)."""
     final = Path(run_dir) / ((summary or {}).get("final_model") or "refined")
     if not final.is_dir():
         return None
-    rec = colmap.read_reconstruction(final)
-    used = used_pairs(rec, min_shared)
-    return retrieval_recall(image_paths, used, top_ks, options)
+    used = run_used_pairs(run_dir, final, min_shared, verified)
+    return None if used is None else retrieval_recall(image_paths, used, top_ks, options)
 
 
 def recall_table(results: dict) -> list[list[str]]:
@@ -149,11 +176,11 @@ def _label(folder: Path) -> str:
     return parts[-1]
 
 
-def study_scenes(run_globs, min_shared: int = 15) -> dict:
+def study_scenes(run_globs, min_shared: int = 15, verified: bool = True) -> dict:
     """``{scene: {"images": {name: path}, "used": set, "runs": [dir]}}``: the finished runs matching
-    `run_globs` grouped by their image folder, the used pairs the union over a group's final models."""
+    `run_globs` grouped by their image folder, the used pairs (`run_used_pairs`) the union over a
+    group's final models (a run's coarse model when it stopped there)."""
     from ..data.images import list_images
-    from ..sfm import colmap
 
     scenes: dict = {}
     runs = sorted({Path(p) for g in run_globs for p in (glob.glob(str(g)) or [g])})
@@ -168,9 +195,12 @@ def study_scenes(run_globs, min_shared: int = 15) -> dict:
         folder = _image_folder(summary, run)
         if not final.is_dir() or folder is None:
             continue
+        used = run_used_pairs(run, final, min_shared, verified)
+        if used is None:
+            continue
         scene = scenes.setdefault(str(folder.resolve()), {"label": _label(folder), "used": set(), "runs": [],
                                                           "images": {p.name: p for p in list_images(folder)}})
-        scene["used"] |= used_pairs(colmap.read_reconstruction(final), min_shared)
+        scene["used"] |= used
         scene["runs"].append(str(run))
     out = {}
     for s in scenes.values():
@@ -182,11 +212,12 @@ def study_scenes(run_globs, min_shared: int = 15) -> dict:
 
 
 def study(run_globs, descriptors=("vlad", "mean", "gem"), top_ks=(5, 10, 20), thresholds=(), min_shared: int = 15,
-          options: dict | None = None, progress: bool = True) -> dict:
-    """Recall of every descriptor (and the pre-screen) on every scene of `study_scenes(run_globs)`."""
+          options: dict | None = None, verified: bool = True, progress: bool = True) -> dict:
+    """Recall of every descriptor (and the pre-screen) on every scene of `study_scenes(run_globs)`;
+    `options`: `RetrievalPairs`' besides ``descriptor`` (e.g. ``query_expansion``)."""
     results = {}
     inliers = SparseInliers() if thresholds else None
-    for label, s in study_scenes(run_globs, min_shared).items():
+    for label, s in study_scenes(run_globs, min_shared, verified).items():
         row = {"images": len(s["images"]), "used_pairs": len(s["used"]), "runs": s["runs"], "descriptors": {}}
         for d in descriptors:
             r = retrieval_recall(s["images"], s["used"], top_ks, {**(options or {}), "descriptor": d})
@@ -238,10 +269,13 @@ def main(argv=None) -> int:
     p.add_argument("--top-k", default="5,10,20")
     p.add_argument("--prescreen", default="", help="sparse-inlier thresholds, e.g. 10,20,30 (none: skipped)")
     p.add_argument("--min-shared", type=int, default=15)
+    p.add_argument("--covisible", action="store_true", help="count every covisible pair as used, verified or not")
+    p.add_argument("--query-expansion", type=int, default=None, help="RetrievalPairs.query_expansion (default: its own)")
     p.add_argument("--json", default=None, help="write the results here")
     a = p.parse_args(argv)
+    options = {} if a.query_expansion is None else {"query_expansion": a.query_expansion}
     results = study(a.runs, [d for d in a.descriptors.split(",") if d], [int(k) for k in a.top_k.split(",") if k],
-                    [int(t) for t in a.prescreen.split(",") if t], a.min_shared)
+                    [int(t) for t in a.prescreen.split(",") if t], a.min_shared, options, verified=not a.covisible)
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(results, indent=1, default=lambda o: sorted(sorted(p) for p in o)))
