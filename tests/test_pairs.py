@@ -13,8 +13,8 @@ from skimage import data
 
 from dfsfm.sfm.pairs import (AutoPairs, ExhaustivePairs, GlobalDescriptor, RetrievalPairs, SequentialPairs,
                              SparseInliers, VLADDescriptors, exhaustive_pairs, folder_loader, global_descriptors,
-                             pairs_from_similarity, prescreen_pairs, retrieval_pairs, sequential_pairs,
-                             spherical_kmeans, vlad)
+                             pairs_from_similarity, prescreen_pairs, query_expansion, retrieval_pairs,
+                             sequential_pairs, spherical_kmeans, vlad)
 
 CONF = Path(__file__).resolve().parents[1] / "conf" / "pairs"
 
@@ -210,6 +210,19 @@ def test_vlad_normalisation():
     assert not vlad(np.zeros((0, 4), np.float32), centres).any()  # no local descriptor: zeros
 
 
+def test_query_expansion():
+    desc = np.array([[1, 0, 0], [0.8, 0.6, 0], [0, 0.6, 0.8], [0, 0, 1]], np.float32)
+    np.testing.assert_array_equal(query_expansion(desc, 0), desc)  # 0: unchanged
+    one = query_expansion(desc, 1)
+    np.testing.assert_allclose(np.linalg.norm(one, axis=1), 1.0, atol=1e-6)
+    # row 0's nearest other row is row 1: their normalised sum
+    np.testing.assert_allclose(one[0], (desc[0] + desc[1]) / np.linalg.norm(desc[0] + desc[1]), atol=1e-6)
+    assert query_expansion(desc, 10).shape == (4, 3)  # m = min(m, n - 1)
+    np.testing.assert_allclose(query_expansion(desc, 3), np.tile(desc.sum(0) / np.linalg.norm(desc.sum(0)), (4, 1)),
+                               atol=1e-6)  # everything: every row the collection's mean
+    assert query_expansion(desc[:1], 3).shape == (1, 3)
+
+
 @pytest.fixture(scope="module")
 def vlad_describe():
     return VLADDescriptors(resize_max=320, keypoints=512, centres=8)
@@ -232,12 +245,53 @@ def test_vlad_descriptors_rank_the_near_duplicate_first_and_are_deterministic(vl
         VLADDescriptors(centres=0)
 
 
+def test_vlad_loads_each_image_once_and_can_learn_on_a_subset(vlad_describe):
+    images = scene_images()
+    calls = []
+
+    def image(i):
+        calls.append(i)
+        return images[i]
+
+    full = vlad_describe.describe_indexed(len(images), image)
+    assert sorted(calls) == list(range(7))  # each image once, the vocabulary's first
+    np.testing.assert_array_equal(full, vlad_describe.describe(images))
+    subset = VLADDescriptors(resize_max=320, keypoints=512, centres=8, vocabulary_images=3)
+    calls.clear()
+    part = subset.describe_indexed(len(images), image)
+    assert calls[:3] == [0, 3, 6] and sorted(calls) == list(range(7))  # spread over the collection
+    np.testing.assert_allclose(np.linalg.norm(part, axis=1), 1.0, atol=1e-5)
+    sim = part @ part.T
+    np.fill_diagonal(sim, -np.inf)
+    assert np.argmax(sim[0]) == 6
+
+
+def test_smallest_top_k():
+    from dfsfm.eval.pair_recall import smallest_top_k
+
+    names = ["a", "b", "c", "d"]
+    sim = np.array([[9, 5, 1, 0],
+                    [5, 9, 4, 1],
+                    [1, 4, 9, 2],
+                    [0, 1, 2, 9]], float)
+    used = {frozenset(p) for p in [("a", "b"), ("c", "d"), ("a", "d")]}
+    # a-b and c-d at top 1 (b's first is a, d's first is c); a-d needs top 3 (d's list: c, b, a)
+    assert smallest_top_k(sim, names, used, 0.6) == 1
+    assert smallest_top_k(sim, names, used, 0.95) == 3
+    for k in (1, 3):
+        selected = {frozenset(p) for p in pairs_from_similarity(sim, names, k)}
+        assert len(used & selected) == (2 if k == 1 else 3)
+    assert smallest_top_k(sim, names, set()) == 0
+
+
 @pytest.mark.parametrize("descriptor", ["vlad", "mean"])
 def test_retrieval_selector_descriptors(descriptor):
     images = scene_images()
     names = [f"view{i}.png" for i in range(len(images))]
     loader = dict(zip(names, images)).__getitem__
-    selector = RetrievalPairs(top_k=1, descriptor=descriptor, resize_max=320, vlad_centres=8, vlad_keypoints=512)
+    # the descriptor alone (query_expansion=0): on 7 images, 3 expansion neighbours average half the collection
+    selector = RetrievalPairs(top_k=1, descriptor=descriptor, resize_max=320, vlad_centres=8, vlad_keypoints=512,
+                              query_expansion=0)
     assert ("view0.png", "view6.png") in selector(names, loader)
     sim = selector.similarity(names, loader)
     assert sim.shape == (7, 7) and np.allclose(np.diag(sim), 1.0, atol=1e-5)
@@ -250,6 +304,8 @@ def test_retrieval_selector_options():
         RetrievalPairs(descriptor="netvlad")
     with pytest.raises(ValueError, match="prescreen_min_inliers"):
         RetrievalPairs(prescreen_min_inliers=-1)
+    with pytest.raises(ValueError, match="query_expansion"):
+        RetrievalPairs(query_expansion=-1)
 
 
 # ---- pre-screen ----------------------------------------------------------------------------------

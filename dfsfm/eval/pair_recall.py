@@ -79,9 +79,29 @@ def _selector(options: dict | None) -> RetrievalPairs:
     return _SELECTORS[key]
 
 
+def smallest_top_k(similarity: np.ndarray, names: list[str], used: set[frozenset], share: float = 0.95) -> int:
+    """The smallest retrieval top_k (`pairs_from_similarity` of `similarity`) whose pairs hold at least
+    `share` of the `used` pairs (0 when there are none). A pair (i, j) is selected at top_k = k when
+    j is among i's k most similar or i among j's."""
+    n = len(names)
+    if not used or n < 2:
+        return 0
+    sim = np.array(similarity, dtype=np.float64, copy=True)
+    np.fill_diagonal(sim, -np.inf)
+    order = np.argsort(-sim, axis=1, kind="stable")
+    rank = np.empty_like(order)
+    rank[np.arange(n)[:, None], order] = np.arange(n)[None, :]  # rank[i, j]: j's place in i's list
+    index = {name: i for i, name in enumerate(names)}
+    needed = sorted(int(min(rank[i, j], rank[j, i])) + 1 for i, j in
+                    (tuple(index[x] for x in p) for p in used if all(x in index for x in p)))
+    if not needed:
+        return 0
+    return needed[max(int(np.ceil(share * len(needed))) - 1, 0)]
+
+
 def retrieval_recall(image_paths: dict[str, Path], used: set[frozenset], top_ks, options: dict | None = None) -> dict:
-    """`{"used_pairs", "images", "descriptor", "top_k": {k: {"recall", "selected", "missed"}}}` for the
-    images `image_paths` (name -> file) and the `used` pairs; `options`: `RetrievalPairs`' (``descriptor``,
+    """`{"used_pairs", "images", "descriptor", "top_k_95", "top_k": {k: {"recall", "selected", "missed"}}}`
+    for the images `image_paths` (name -> file) and the `used` pairs (`top_k_95`: `smallest_top_k`); `options`: `RetrievalPairs`' (``descriptor``,
     ``resize_max``, ``gem_p``, ...; the old ``pooling`` is taken as ``descriptor``)."""
     from ..data.images import load_image
 
@@ -89,7 +109,8 @@ def retrieval_recall(image_paths: dict[str, Path], used: set[frozenset], top_ks,
     names = sorted(image_paths)
     n = len(names)
     sim = selector.similarity(names, lambda name: load_image(image_paths[name])) if n >= 2 else np.zeros((n, n))
-    out = {"used_pairs": len(used), "images": n, "descriptor": selector.options["descriptor"], "top_k": {}}
+    out = {"used_pairs": len(used), "images": n, "descriptor": selector.options["descriptor"],
+           "top_k_95": smallest_top_k(sim, names, used), "top_k": {}}
     for k in top_ks:
         selected = {frozenset(p) for p in pairs_from_similarity(sim, names, int(k))}
         kept = len(used & selected)
@@ -222,6 +243,7 @@ def study(run_globs, descriptors=("vlad", "mean", "gem"), top_ks=(5, 10, 20), th
         for d in descriptors:
             r = retrieval_recall(s["images"], s["used"], top_ks, {**(options or {}), "descriptor": d})
             row["descriptors"][d] = r["top_k"]
+            row.setdefault("top_k_95", {})[d] = r["top_k_95"]
         if thresholds:
             inliers.features.clear()
             row["prescreen"] = prescreen_recall(s["images"], s["used"], thresholds, inliers)
@@ -239,15 +261,17 @@ def study_markdown(results: dict) -> str:
     first = next(iter(results.values()))
     descriptors = list(first["descriptors"])
     ks = sorted({int(k) for r in results.values() for d in r["descriptors"].values() for k in d})
-    head = ["scene", "images", "used pairs"] + [f"{d} top {k}" for d in descriptors for k in ks]
+    head = (["scene", "images", "used pairs"] + [f"{d} top {k}" for d in descriptors for k in ks]
+            + [f"{d}: top_k for 95 %" for d in descriptors])
     lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
     for label, r in results.items():
         cells = [f"{100 * r['descriptors'][d][k]['recall']:.1f} / {100 * r['descriptors'][d][k]['selected']:.0f}"
-                 for d in descriptors for k in ks]
+                 for d in descriptors for k in ks] + [str(r["top_k_95"][d]) for d in descriptors]
         lines.append(f"| {label} | {r['images']} | {r['used_pairs']} | " + " | ".join(cells) + " |")
     mins = [f"**{100 * min(r['descriptors'][d][k]['recall'] for r in results.values()):.1f}**"
-            for d in descriptors for k in ks]
-    lines.append("| **min recall** | | | " + " | ".join(mins) + " |")
+            for d in descriptors for k in ks] + [f"**{max(r['top_k_95'][d] for r in results.values())}**"
+                                                 for d in descriptors]
+    lines.append("| **min recall / max top_k** | | | " + " | ".join(mins) + " |")
     pre = {label: r["prescreen"] for label, r in results.items() if r.get("prescreen")}
     if pre:
         ts = sorted({int(t) for p in pre.values() for t in p["min_inliers"]})
