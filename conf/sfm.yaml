@@ -54,7 +54,11 @@ camera:
   principal_point_min_shift_px: 4.0  # ... and this many pixels ...
   principal_point_min_significance: 10.0  # ... and this many standard deviations (bundle adjustment covariance, which
                                          # sees only noise: thin texture-poor models pull a centred one 4 sigma off) ...
-  principal_point_max_shift: 0.1     # ... and at most this x the side (beyond: a camera running away)
+  principal_point_max_shift: 0.1     # ... and at most this x the side (beyond: a camera running away);
+                                     # below the min_shift fraction of the side it is refined only when ...
+  principal_point_min_effect: 0.25   # ... the systematic residual the free point explains per image coordinate is at
+                                     # least this many noise standard deviations (its Mahalanobis shift / sqrt(2 x
+                                     # observations): a centred camera's pull stays near 0.1, however many observations)
 
 verification:
   ransac_max_error: auto  # px, or auto: half of quantization.r (4 px for r = 8; 4 px when r = 0)

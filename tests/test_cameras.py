@@ -120,15 +120,15 @@ def test_distortion_is_refined_only_when_the_matches_reach_the_outer_image():
 
 @pytest.fixture(scope="module")
 def pp_scenes(tmp_path_factory):
-    """Two small synthetic scenes, a decentred camera (a crop: 14 / -9 px off on 320x240) and a
-    centred one, rendered once for the tests below."""
+    """Small synthetic scenes, a decentred camera (a crop: 14 / -9 px off on 320x240), a slightly
+    decentred one (4 / -1.5 px) and a centred one, rendered once for the tests below."""
     from dfsfm.data.synthetic import SyntheticConfig, generate
 
     root = tmp_path_factory.mktemp("pp")
     return {(dx, dy): generate(SyntheticConfig(out=str(root / f"scene_{dx}_{dy}"), num_views=8, width=320,
                                                height=240, seed=5, orbit_arc_deg=120, principal_dx=dx,
                                                principal_dy=dy, ply=False), progress=False)
-            for dx, dy in [(14.0, -9.0), (0.0, 0.0)]}
+            for dx, dy in [(14.0, -9.0), (0.0, 0.0), (4.0, -1.5)]}
 
 
 def _noisy_model(scenes, dx, dy, noise=0.3):
@@ -180,6 +180,25 @@ def test_a_centred_principal_point_is_held(pp_scenes):
     assert principal_point_choice(rec, PrincipalPointSettings("refine"))["refined"]
 
 
+def test_a_slightly_decentred_principal_point_is_refined_by_its_effect(pp_scenes):
+    """4.3 px off on 320x240 is 1.3 % of the side, under `principal_point_min_shift`; but the free
+    point explains a residual of several noise standard deviations per coordinate (its effect), so
+    `auto` refines it. The centred camera's effect stays far below the bar."""
+    from dfsfm.sfm.cameras import PrincipalPointSettings, principal_point_choice
+
+    rec, _ = _noisy_model(pp_scenes, 4.0, -1.5)
+    choice = principal_point_choice(rec, PrincipalPointSettings("auto"))
+    assert choice["refined"], choice
+    e = choice["cameras"][1]
+    assert np.hypot(*e["shift_px"]) < 0.015 * 320 and e["effect"] > 0.25
+    np.testing.assert_allclose(e["shift_px"], [4.0, -1.5], atol=1.0)
+    assert e["mahalanobis"] == pytest.approx(e["effect"] * np.sqrt(2 * e["observations"]), rel=1e-2)
+    held = principal_point_choice(rec, PrincipalPointSettings("auto", min_effect=1e3))
+    assert not held["refined"] and "effect" in held["why"], held
+    centred, _ = _noisy_model(pp_scenes, 0.0, 0.0)
+    assert principal_point_choice(centred, PrincipalPointSettings("auto"))["cameras"][1]["effect"] < 0.1
+
+
 def test_principal_point_is_held_when_the_tracks_do_not_determine_it(pp_scenes):
     """Keypoints 10 px off: the shift is within the noise (too few standard deviations), so `auto`
     holds it and says why; a shift beyond `principal_point_max_shift` is held as well."""
@@ -195,6 +214,7 @@ def test_principal_point_is_held_when_the_tracks_do_not_determine_it(pp_scenes):
 
 def test_principal_point_options_are_checked():
     for key, value in [("principal_point", "free"), ("principal_point_min_significance", -1),
-                       ("principal_point_max_shift", 0.7), ("principal_point_min_shift", "big")]:
+                       ("principal_point_max_shift", 0.7), ("principal_point_min_shift", "big"),
+                       ("principal_point_min_effect", 0)]:
         with pytest.raises(SfMError, match=f"camera.{key}="):
             validate_config(cfg(**{f"camera.{key}": value}))

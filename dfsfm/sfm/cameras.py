@@ -132,6 +132,7 @@ class PrincipalPointSettings:
     min_shift_px: float = 4.0
     min_significance: float = 10.0
     max_shift: float = 0.1
+    min_effect: float = 0.25
 
     @classmethod
     def from_config(cls, camera) -> "PrincipalPointSettings":
@@ -141,7 +142,8 @@ class PrincipalPointSettings:
                   "principal_point_min_shift": camera.get("principal_point_min_shift", 0.015),
                   "principal_point_min_shift_px": camera.get("principal_point_min_shift_px", 4.0),
                   "principal_point_min_significance": camera.get("principal_point_min_significance", 10.0),
-                  "principal_point_max_shift": camera.get("principal_point_max_shift", 0.1)}
+                  "principal_point_max_shift": camera.get("principal_point_max_shift", 0.1),
+                  "principal_point_min_effect": camera.get("principal_point_min_effect", 0.25)}
         require(values["principal_point"], "camera.principal_point", lambda v: v in PRINCIPAL_POINT_MODES,
                 f"one of {', '.join(PRINCIPAL_POINT_MODES)}", number=False)
         for key in ("principal_point_min_shift", "principal_point_max_shift"):
@@ -151,9 +153,11 @@ class PrincipalPointSettings:
                 lambda v: v >= 0, "a number of standard deviations >= 0")
         require(values["principal_point_min_shift_px"], "camera.principal_point_min_shift_px", lambda v: v >= 0,
                 "a number of pixels >= 0")
+        require(values["principal_point_min_effect"], "camera.principal_point_min_effect", lambda v: v > 0,
+                "a number > 0 (noise standard deviations per image coordinate)")
         return cls(str(values["principal_point"]), float(values["principal_point_min_shift"]),
                    float(values["principal_point_min_shift_px"]), float(values["principal_point_min_significance"]),
-                   float(values["principal_point_max_shift"]))
+                   float(values["principal_point_max_shift"]), float(values["principal_point_min_effect"]))
 
 
 @dataclass(frozen=True)
@@ -214,10 +218,19 @@ def principal_point_choice(rec, settings: PrincipalPointSettings, refine_distort
 
     So `auto`, in the last refinement iteration, solves the bundle adjustment once with the
     principal points free (`colmap.principal_point_evidence`) and refines them when every
-    camera's moves clearly off the centre: by at least `min_shift` x the longest image side and
-    `min_shift_px`, by at least `min_significance` standard deviations on one axis, and by at most
-    `max_shift` x the side (beyond, a camera running away, not a decentred one). `refine` always
-    refines, `fixed` never (COLMAP's behaviour).
+    camera's moves clearly off the centre: by at least `min_shift_px`, by at least
+    `min_significance` standard deviations on one axis, by at most `max_shift` x the side (beyond,
+    a camera running away, not a decentred one), and either by at least `min_shift` x the longest
+    image side or with an `effect` of at least `min_effect`.
+
+    The effect (`colmap.principal_point_evidence`) is the shift's Mahalanobis length over
+    sqrt(2 x observations): the systematic residual per image coordinate the free principal point
+    explains, in noise standard deviations. Significance alone grows with the number of
+    observations, so a small systematic pull of a well-observed centred camera is as significant
+    as a real offset (lund_door: 0.9 % of the side at 28 standard deviations); the effect does not
+    grow. On the hard-scene benchmark's renders a real 7 px offset on 640 (decentred_small, 1.1 %)
+    has an effect of 0.55 and the 14.6 px one 0.44, while the centred textured scene's pull (3.8 px)
+    has 0.11. `refine` always refines, `fixed` never (COLMAP's behaviour).
     """
     from .colmap import principal_point_evidence
 
@@ -233,9 +246,11 @@ def principal_point_choice(rec, settings: PrincipalPointSettings, refine_distort
         shift = float(np.hypot(*e["shift_px"]))
         significance = max(abs(d) / max(sd, 1e-9) for d, sd in zip(e["shift_px"], e["sigma_px"]))
         e["significance"] = significance
-        if shift < max(settings.min_shift * side, settings.min_shift_px):
-            held.append(f"camera {cid}: shift {shift:.1f} px < max({settings.min_shift:g} x {side}, "
-                        f"{settings.min_shift_px:g}) px")
+        if shift < settings.min_shift_px:
+            held.append(f"camera {cid}: shift {shift:.1f} px < {settings.min_shift_px:g} px")
+        elif shift < settings.min_shift * side and e["effect"] < settings.min_effect:
+            held.append(f"camera {cid}: shift {shift:.1f} px < {settings.min_shift:g} x {side} and its effect "
+                        f"{e['effect']:.3f} < {settings.min_effect:g}")
         elif significance < settings.min_significance:
             held.append(f"camera {cid}: shift {shift:.1f} px is {significance:.1f} < {settings.min_significance:g} "
                         "standard deviations")
@@ -244,7 +259,8 @@ def principal_point_choice(rec, settings: PrincipalPointSettings, refine_distort
     out["refined"] = bool(cameras) and not held
     out["cameras"] = {int(c): {"shift_px": [round(v, 3) for v in e["shift_px"]],
                                "sigma_px": [round(v, 3) for v in e["sigma_px"]],
-                               "significance": round(e["significance"], 2), "observations": e["observations"]}
+                               "significance": round(e["significance"], 2), "observations": e["observations"],
+                               "mahalanobis": round(e["mahalanobis"], 2), "effect": round(e["effect"], 4)}
                       for c, e in cameras.items()}
     if not cameras:
         out["why"] = "the covariance of the free principal points could not be estimated"

@@ -651,15 +651,26 @@ def principal_point_evidence(rec: pycolmap.Reconstruction, max_iterations: int =
                              refine_distortion: bool = True, function_tolerance: float = 1e-6) -> dict:
     """What the tracks say about each camera's principal point: `camera_covariances` with the
     principal points free. Per camera id: `shift_px` (of the free solution from the current
-    principal point), `sigma_px` (per axis) and `observations`; empty when the covariance cannot
+    principal point), `sigma_px` (per axis), `observations`, `mahalanobis` (the shift's length in
+    standard deviations, both axes together) and `effect` (``mahalanobis / sqrt(2 x observations)``:
+    the systematic residual per image coordinate that the free principal point explains, in noise
+    standard deviations; a pull by noise and small systematic errors stays near 0 however many
+    observations, a real offset is a fixed share of the noise); empty when the covariance cannot
     be estimated."""
     trial, covs = camera_covariances(rec, True, refine_distortion, max_iterations, num_threads, function_tolerance)
     per_camera = {}
     for cid, e in covs.items():
         pp_idx = list(trial.cameras[cid].principal_point_idxs())
         shift = e["params"][pp_idx] - np.asarray(rec.cameras[cid].params)[pp_idx]
+        rows = [e["free"].index(k) for k in pp_idx]
+        cov = np.asarray(e["cov"])[np.ix_(rows, rows)]
+        try:
+            mahalanobis = float(np.sqrt(max(shift @ np.linalg.solve(cov, shift), 0.0)))
+        except np.linalg.LinAlgError:
+            mahalanobis = float("inf")
         per_camera[cid] = {"shift_px": shift.tolist(), "sigma_px": parameter_sigma(e, pp_idx).tolist(),
-                           "observations": e["observations"]}
+                           "observations": e["observations"], "mahalanobis": mahalanobis,
+                           "effect": mahalanobis / np.sqrt(2.0 * max(e["observations"], 1))}
     return per_camera
 
 
