@@ -532,7 +532,7 @@ class AutoPairs(PairSelector):
     images, and beyond a few dozen most of them do not overlap (matching and RANSAC cost the same on
     them). The pre-screen (`prescreen_min_inliers` > 0) applies to both. `last` says which was used."""
 
-    def __init__(self, max_exhaustive: int = 50, top_k: int = 25, descriptor: str = "vlad",
+    def __init__(self, max_exhaustive: int = 50, top_k: int = 20, descriptor: str = "vlad",
                  resize_max: int | None = None, gem_p: float = 3.0, vlad_centres: int = 64, vlad_keypoints: int = 4096,
                  seed: int = 0, query_expansion: int = 3, prescreen_min_inliers: int = 0, device: str = "cpu",
                  pooling: str | None = None):
