@@ -3,6 +3,7 @@
 defaults:
   - matcher: xfeat_star
   - pairs: exhaustive
+  - engine: local         # engine=ray: matching and refinement on Ray workers (conf/engine/, docs/cluster.md)
   - override hydra/job_logging: console
   - override hydra/help: sfm   # python sfm.py --help: conf/hydra/help/sfm.yaml
   - _self_

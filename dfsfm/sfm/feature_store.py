@@ -102,4 +102,10 @@ class FeatureStore:
         self.written += 1
 
     def size_bytes(self) -> int:
-        return sum(p.stat().st_size for p in self.folder.glob("*.npy")) if self.folder.exists() else 0
+        return folder_bytes(self.folder)
+
+
+def folder_bytes(folder: str | os.PathLike) -> int:
+    """The size of the maps in a store's folder (0 when there is none)."""
+    folder = Path(folder)
+    return sum(p.stat().st_size for p in folder.glob("*.npy")) if folder.exists() else 0

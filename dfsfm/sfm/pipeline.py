@@ -23,7 +23,8 @@ The stages' parts live beside it: `inputs` (the images), `cameras`, `stages` (ti
 points), `options` (checks, `SfMError`), `colmap` (pycolmap), `match_cache`, `matchers`, `pairs`,
 `orientation`, `filters`, `quantization`, `coarse_settings` (quantization, verification, mapping),
 `refinement`, `uncertainty` (the refiner's per-observation uncertainty file), `evidence` (the final
-model's checks), `report`. This module is the one that reads the configuration: `validate_config`
+model's checks), `report`, `engine` (where matching and the refiner's chunks run: here, or on Ray
+workers). This module is the one that reads the configuration: `validate_config`
 builds each stage's checked settings once (their `from_config`) and the stages take those.
 """
 
@@ -47,6 +48,7 @@ from tqdm import tqdm
 from ..data.files import FolderLock, FolderLockedError, atomic_write_text, file_sha1
 from .cameras import CameraSettings, build_cameras, distortion_choice, distortion_mode, focal_warnings
 from .coarse_settings import MappingSettings, QuantizationSettings, VerificationSettings
+from .engine import EngineSettings, make_engine
 from .filters import FilterSettings
 from .inputs import ImageSet, InputSettings, resolve_inputs
 from .options import SfMError, error_line
@@ -75,6 +77,7 @@ class RunSettings:
     mapping: MappingSettings
     refine: RefineSettings
     checks: CheckSettings
+    engine: EngineSettings = EngineSettings()
 
 
 def validate_config(cfg: DictConfig) -> RunSettings:
@@ -93,7 +96,7 @@ def validate_config(cfg: DictConfig) -> RunSettings:
             quantization=QuantizationSettings.from_config(cfg.quantization),
             verification=VerificationSettings.from_config(cfg.verification),
             mapping=MappingSettings.from_config(cfg.mapping), refine=RefineSettings.from_config(cfg.refine),
-            checks=CheckSettings.from_config(cfg.get("checks")))
+            checks=CheckSettings.from_config(cfg.get("checks")), engine=EngineSettings.from_config(cfg.get("engine")))
     except ValueError as e:
         raise SfMError(str(e)) from e
     if settings.mapping.mapper == "known_poses":
@@ -114,78 +117,119 @@ def cache_folder(cfg: DictConfig, out: Path) -> Path:
     return Path(str(cfg.match_cache)).expanduser() if cfg.get("match_cache") else out / "cache"
 
 
+class ChunkMatcher:
+    """Matches chunks of pair jobs `((a, b), reverse)` (a reverse job matches image b to image a):
+    what an engine's worker holds for matching (`dfsfm.sfm.engine`). `match(chunk)` gives each job
+    `(Matches in stored pixels, None, None)`, or `(None, error, traceback)` where the matcher raised
+    on the pair (it is left out). Images are turned upright (`turns`: name -> quarter turns) before
+    matching and the points turned back. A chunk is matched in batches of the matcher's
+    `batch_size`; a batch that raises is matched pair by pair."""
+
+    def __init__(self, matcher, load, turns: dict[str, int], sizes: dict[str, tuple[int, int]]):
+        self.matcher, self.load, self.turns, self.sizes = matcher, load, turns, sizes
+
+    def _turn(self, name: str) -> int:
+        return self.turns.get(name, 0) % 4
+
+    def _run(self, chunk):
+        from .matchers import Matches
+        from .orientation import rotate_image, unrotate_points
+
+        def back(points, name):  # matcher points of the upright image -> stored pixels
+            k = self._turn(name)
+            return points if k == 0 else unrotate_points(points, k, self.sizes[name])
+
+        names = [(b, a) if rev else (a, b) for (a, b), rev in chunk]
+        outs = self.matcher.match_batch([(rotate_image(self.load(f), self._turn(f)),
+                                          rotate_image(self.load(s), self._turn(s))) for f, s in names])
+        return [(Matches(back(m.kpts0, f), back(m.kpts1, s), m.scores), None, None) for m, (f, s) in zip(outs, names)]
+
+    def _guarded(self, chunk):
+        try:
+            return self._run(chunk)
+        except MemoryError:
+            raise
+        except Exception as e:  # noqa: BLE001 - a matcher on odd data; reported per pair
+            if len(chunk) > 1:
+                return [r for job in chunk for r in self._guarded([job])]
+            import traceback
+
+            return [(None, f"{type(e).__name__}: {e}", traceback.format_exc())]
+
+    def match(self, chunk) -> list:
+        batch = max(1, int(getattr(self.matcher, "batch_size", 1) or 1))
+        return [r for k in range(0, len(chunk), batch) for r in self._guarded(chunk[k:k + batch])]
+
+
+def chunk_matcher(matcher_spec: dict, paths: dict[str, str], turns: dict[str, int],
+                  sizes: dict[str, tuple[int, int]], device: str | None) -> ChunkMatcher:
+    """A worker's `ChunkMatcher` (the `build` of matching's `Work`): the matcher of `matcher_spec`
+    (on `device` when given) over the images at `paths`."""
+    spec = dict(matcher_spec)
+    if device is not None:
+        spec["device"] = device
+    images = ImageSet(Path("."), list(paths), sizes, {n: Path(p) for n, p in paths.items()})
+    return ChunkMatcher(instantiate(spec), images.load, turns, sizes)
+
+
 def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]], out: Path,
-                progress: bool = True, both_ways: bool = False, orientation=None):
-    """Run the matcher on every pair not in the cache.
+                progress: bool = True, both_ways: bool = False, orientation=None, engine=None):
+    """Run the matcher on every pair not in the cache, on `engine`'s workers (`dfsfm.sfm.engine`;
+    None: in this process).
 
     With an `orientation` (`dfsfm.sfm.orientation.OrientationResult`), both images of a pair are
     turned upright before matching; points come back in stored pixels.
     Returns ({pair: Matches}, {pair: Matches of the reverse matching, image 1 -> image 0} (empty
     unless `both_ways`), matcher name).
     """
+    from .engine import LocalEngine, Work, chunked
     from .match_cache import CorruptEntryError, MatchCache
     from .matchers import Matches
-    from .orientation import rotate_image, unrotate_points
 
+    engine = LocalEngine() if engine is None else engine
     matcher = instantiate(cfg.matcher)
     cache_dir = cache_folder(cfg, out)
     cache_dir.mkdir(parents=True, exist_ok=True)
-    image = images.load
 
     # Cache entries are keyed by image content too: a rerun on edited or different images with the
     # same names never reuses stale matches. A reverse matching is stored under its own key.
-    digest = {n: (images.digests.get(n) or file_sha1(images.paths[n]))[:16] for n in {x for p in pairs for x in p}}
-
-    def turn(name):  # quarter turns that bring `name` upright
-        return orientation.rotations.get(name, 0) % 4 if orientation is not None else 0
+    used = {x for p in pairs for x in p}
+    digest = {n: (images.digests.get(n) or file_sha1(images.paths[n]))[:16] for n in used}
+    turns = {n: k % 4 for n, k in (orientation.rotations.items() if orientation is not None else ()) if k % 4}
 
     def tag(name):
-        return f"{name}#{digest[name]}" + (f"@rot{90 * turn(name)}" if turn(name) else "")
+        return f"{name}#{digest[name]}" + (f"@rot{90 * turns[name]}" if name in turns else "")
 
     def key(job):
         (a, b), reverse = job
         first, second = (b, a) if reverse else (a, b)
         return (tag(first) + ("#reverse" if reverse else ""), tag(second))
 
-    def back(points, name):  # matcher points of the upright image -> stored pixels
-        k = turn(name)
-        return points if k == 0 else unrotate_points(points, k, images.sizes[name])
-
-    def run(chunk):
-        names = [(b, a) if rev else (a, b) for (a, b), rev in chunk]
-        outs = matcher.match_batch([(rotate_image(image(f), turn(f)), rotate_image(image(s), turn(s)))
-                                    for f, s in names])
-        return [Matches(back(m.kpts0, f), back(m.kpts1, s), m.scores) for m, (f, s) in zip(outs, names)]
-
+    local = ChunkMatcher(matcher, images.load, turns, images.sizes)
+    work = Work("matcher", chunk_matcher, (
+        OmegaConf.to_container(cfg.matcher, resolve=True), {n: str(images.paths[n]) for n in sorted(used)}, turns,
+        {n: images.sizes[n] for n in sorted(used)}, engine.settings.device))
     failed: dict = {}  # job -> error of a pair the matcher could not match
-
-    def run_guarded(chunk):
-        """`run`, but a batch that raises is matched pair by pair, and a pair that raises is left
-        out (with a warning), not cached: a rerun tries it again."""
-        try:
-            return run(chunk)
-        except MemoryError:
-            raise
-        except Exception as e:  # noqa: BLE001 - a matcher on odd data; reported per pair below
-            if len(chunk) > 1:
-                return [m for job in chunk for m in run_guarded([job])]
-            (a, b), _ = chunk[0]
-            failed[chunk[0]] = f"{type(e).__name__}: {e}"
-            log.warning("matching (%s, %s) failed, the pair is left out: %s", a, b, failed[chunk[0]])
-            log.debug("matcher traceback", exc_info=True)
-            return [None]
 
     def match_into(cache, todo, desc):
         batch = max(1, int(getattr(matcher, "batch_size", 1) or 1))
+        # a worker's chunk is whole batches: the network sees the batches a local run gives it
+        step = batch * -(-engine.settings.chunk_pairs // batch) if engine.distributed else batch
+        chunks = chunked(todo, step)
+        done = 0
         with tqdm(total=len(todo), desc=desc, unit="pair", disable=not progress) as bar:
-            for k in range(0, len(todo), batch):
-                chunk = todo[k:k + batch]
-                for job, m in zip(chunk, run_guarded(chunk)):
+            for k, results in engine.map(work, "match", chunks, local=local):
+                for job, (m, error, trace) in zip(chunks[k], results):
                     if m is not None:
                         cache.put(key(job), m)
-                cache.flush()  # every finished pair is on disk: a killed run loses only the batch at hand
-                bar.update(len(chunk))
-                fault_point(f"matched:{k + len(chunk)}")
+                        continue
+                    failed[job] = error  # left out, not cached: a rerun tries it again
+                    log.warning("matching (%s, %s) failed, the pair is left out: %s", *job[0], error)
+                    log.debug("matcher traceback:\n%s", trace)
+                cache.flush()  # every finished pair is on disk: a killed run loses only the chunks at hand
+                bar.update(len(chunks[k]))
+                done += len(chunks[k])
+                fault_point(f"matched:{done}")
 
     def read(cache, job):
         if job in failed:
@@ -197,29 +241,32 @@ def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]],
         cache_lock = FolderLock(cache_dir, "match cache").acquire() if cache_dir != out / "cache" else None
     except FolderLockedError as e:
         raise SfMError(str(e)) from e
-    with cache_lock or nullcontext(), MatchCache(cache_dir, matcher.config_key()) as cache:
-        todo = [j for j in jobs if key(j) not in cache]
-        if len(todo) < len(jobs):
-            log.info("match cache: %d of %d pairs already matched", len(jobs) - len(todo), len(jobs))
-        match_into(cache, todo, f"matching ({matcher.name})")
-        found = {}
-        damaged = []
-        for job in jobs:
-            try:
-                found[job] = read(cache, job)
-            except CorruptEntryError as e:
-                log.warning("%s; matching the pair again", e)
-                cache.discard(key(job))
-                damaged.append(job)
-        if damaged:
-            match_into(cache, damaged, f"rematching ({matcher.name})")
-            found.update({job: read(cache, job) for job in damaged})
-        if failed and len(failed) == len(jobs):
-            first = next(iter(failed.values()))
-            raise SfMError(f"matcher={matcher.name} failed on every pair (first error: {first}); run with "
-                           "verbose=true for the traceback")
-        forward = {p: found[(p, False)] for p in pairs}
-        backward = {p: found[(p, True)] for p in pairs} if both_ways else {}
+    try:
+        with cache_lock or nullcontext(), MatchCache(cache_dir, matcher.config_key()) as cache:
+            todo = [j for j in jobs if key(j) not in cache]
+            if len(todo) < len(jobs):
+                log.info("match cache: %d of %d pairs already matched", len(jobs) - len(todo), len(jobs))
+            match_into(cache, todo, f"matching ({matcher.name})")
+            found = {}
+            damaged = []
+            for job in jobs:
+                try:
+                    found[job] = read(cache, job)
+                except CorruptEntryError as e:
+                    log.warning("%s; matching the pair again", e)
+                    cache.discard(key(job))
+                    damaged.append(job)
+            if damaged:
+                match_into(cache, damaged, f"rematching ({matcher.name})")
+                found.update({job: read(cache, job) for job in damaged})
+            if failed and len(failed) == len(jobs):
+                first = next(iter(failed.values()))
+                raise SfMError(f"matcher={matcher.name} failed on every pair (first error: {first}); run with "
+                               "verbose=true for the traceback")
+            forward = {p: found[(p, False)] for p in pairs}
+            backward = {p: found[(p, True)] for p in pairs} if both_ways else {}
+    finally:
+        engine.release("matcher")  # the workers' matchers (and GPUs) go back before refinement
     return forward, backward, matcher
 
 
@@ -241,12 +288,12 @@ def filter_matches(f: FilterSettings, images: ImageSet, forward: dict, backward:
 
 
 def coarse_sfm(cfg: DictConfig, settings: RunSettings, images: ImageSet, out: Path, stages: StageLog, summary: dict,
-               progress: bool = True):
+               progress: bool = True, engine=None):
     """Pairs, matching, filtering, quantization, database, verification and mapping; returns the
     models COLMAP built, best first, the database path and each image's quarter turns that make it
     upright (`dfsfm.sfm.orientation`; empty for SIFT) (the `summary` is filled in). `cfg` gives the
     matcher, the pair selection and the run's seed and threads; the stages' options come checked in
-    `settings` (`validate_config`)."""
+    `settings` (`validate_config`). Matching runs on `engine`'s workers (None: here)."""
     from . import colmap
     from .quantization import build_keypoints, quantize_matches
 
@@ -277,7 +324,8 @@ def coarse_sfm(cfg: DictConfig, settings: RunSettings, images: ImageSet, out: Pa
                                                progress)
         with stages.stage("matching"):
             raw, backward, matcher = match_pairs(cfg, images, pairs, out, progress,
-                                                 both_ways=settings.filters.mutual, orientation=orientation)
+                                                 both_ways=settings.filters.mutual, orientation=orientation,
+                                                 engine=engine)
             matcher_name = matcher.name
         with stages.stage("filtering"):
             filtered, removed = filter_matches(settings.filters, images, raw, backward)
@@ -426,7 +474,12 @@ def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
                             lock.stale_owner.get("started"))
             if previous is not None:
                 log.info("output %s: the previous run's results were moved to %s", out, previous)
-            return _run_sfm(cfg, settings, out, known_poses, progress)
+            try:  # Ray started (or joined) here, shut down at the end when this run started it
+                engine = make_engine(settings.engine)
+            except ValueError as e:
+                raise SfMError(str(e)) from e
+            with engine:
+                return _run_sfm(cfg, settings, out, known_poses, progress, engine)
         finally:
             logging.getLogger().removeHandler(handler)
             handler.close()
@@ -455,13 +508,14 @@ def set_aside_previous(out: Path, keep=()) -> Path | None:
     return previous
 
 
-def _run_sfm(cfg: DictConfig, run_settings: RunSettings, out: Path, known_poses: bool, progress: bool) -> dict:
+def _run_sfm(cfg: DictConfig, run_settings: RunSettings, out: Path, known_poses: bool, progress: bool,
+             engine) -> dict:
     from . import colmap
-    from .refinement import FeatureMemo, RefinementError, load_configured_refiner, run_refinement
+    from .refinement import FeatureMemo, RefinementError, RemoteRefiner, load_configured_refiner, run_refinement
     from .console import gt_comparison
 
     stages = StageLog()
-    summary: dict = {"output": str(out)}
+    summary: dict = {"output": str(out), "engine": engine.describe()}
     settings, camera = run_settings.refine, run_settings.camera
     net = None
     if settings.iterations and settings.refiner != "none":
@@ -486,7 +540,7 @@ def _run_sfm(cfg: DictConfig, run_settings: RunSettings, out: Path, known_poses:
         _, turns = orientation_stage(run_settings.orientation, names, images, covisible_pairs(ranked[0]), stages,
                                      summary, progress)
     else:
-        ranked, db_path, turns = coarse_sfm(cfg, run_settings, images, out, stages, summary, progress)
+        ranked, db_path, turns = coarse_sfm(cfg, run_settings, images, out, stages, summary, progress, engine)
         summary["mode"] = "known_poses" if known_poses else "full"
     coarse = ranked[0]
     colmap.replace_model(coarse, out / "coarse")
@@ -508,6 +562,12 @@ def _run_sfm(cfg: DictConfig, run_settings: RunSettings, out: Path, known_poses:
     memo = FeatureMemo(settings.feature_memory_mb << 20, settings.precision,
                        store=cache_folder(cfg, out) / "refiner_features" if settings.feature_store else None)
     uncertainty: list[dict] = []  # the refiner's per-observation uncertainty, per iteration
+    remote = None  # the refiner's chunks on the engine's workers, each with its share of the feature memory
+    if engine.distributed and net is not None and settings.iterations:
+        worker = replace(settings, device=run_settings.engine.device)
+        remote = RemoteRefiner(engine, (worker, {n: str(images.paths[n]) for n in images.names}, turns,
+                                        memo.store_root, (settings.feature_memory_mb << 20) // engine.workers),
+                               store=memo.store_root is not None)
     if settings.iterations:
         rec = colmap.read_reconstruction(out / "coarse")
         try:
@@ -517,7 +577,7 @@ def _run_sfm(cfg: DictConfig, run_settings: RunSettings, out: Path, known_poses:
                                      seed=int(cfg.seed), num_threads=int(cfg.num_threads), progress=progress,
                                      turns=turns, feature_memo=memo,
                                      principal_point=camera.principal_point,
-                                     uncertainty=uncertainty)
+                                     uncertainty=uncertainty, remote=remote)
             if history[-1].get("stopped"):  # a later iteration emptied the model: keep the last that did not
                 rec = colmap.read_reconstruction(out / f"refined_iter{history[-1]['iteration']}")
                 summary["refinement_stopped"] = history[-1]["stopped"]
@@ -532,6 +592,7 @@ def _run_sfm(cfg: DictConfig, run_settings: RunSettings, out: Path, known_poses:
             _finish(cfg, out, summary, images)
             raise SfMError(f"{why}; the coarse model ({stats['registered_images']} images, {stats['points']} "
                            f"points) is in {out / 'coarse'}") from e
+        engine.release("refiner")  # the workers' refiners (and GPUs) go back; the report runs here
         summary["refiner_features"] = memo.report()
         for h in history:
             if scene_root is not None:

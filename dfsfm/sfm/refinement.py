@@ -195,6 +195,7 @@ class FeatureMemo:
         self._digests: dict[str, tuple[str, tuple[int, int]]] = {}  # name -> (pixels digest, (h, w))
         self.computed: Counter = Counter()
         self.from_store: Counter = Counter()
+        self.worker_folders: list[str] = []  # the stores an engine's workers wrote to (`add_worker_counts`)
 
     def get(self, name: str) -> tuple[FeatureMap, float] | None:
         if name not in self.items:
@@ -266,17 +267,28 @@ class FeatureMemo:
             timings["features"] = timings.get("features", 0.0) + time.perf_counter() - t0
         return fmap, s
 
+    def add_worker_counts(self, counts: dict) -> None:
+        """Count what an engine's worker did (`ChunkRefiner.counts`): its computations and reads per
+        image, the maps it dropped and the stores it wrote to."""
+        self.computed.update(counts["computed"])
+        self.from_store.update(counts["from_store"])
+        self.dropped += int(counts["dropped"])
+        self.worker_folders += [f for f in counts["stores"] if f not in self.worker_folders]
+
     def report(self) -> dict:
         """What `summary.json` records: images, computations (each image's at most once with a
-        store), maps read from the store, the store's folders and size."""
-        stores = list(self._stores.values())
+        store), maps read from the store, the store's folders and size (this process's and an
+        engine's workers' together)."""
+        from .feature_store import folder_bytes
+
+        folders = list(dict.fromkeys([str(st.folder) for st in self._stores.values()] + self.worker_folders))
         return {"images": len(set(self.computed) | set(self.from_store)),
                 "computed": int(sum(self.computed.values())),
                 "max_computed_per_image": int(max(self.computed.values(), default=0)),
                 "read_from_store": int(sum(self.from_store.values())),
                 "pushed_out_of_memory": int(self.dropped),
-                "store": [str(st.folder) for st in stores] if stores else None,
-                "store_mb": round(sum(st.size_bytes() for st in stores) / 2 ** 20, 1) if stores else 0.0}
+                "store": folders or None,
+                "store_mb": round(sum(folder_bytes(f) for f in folders) / 2 ** 20, 1) if folders else 0.0}
 
 
 def feature_size(h: int, w: int, max_edge: int) -> tuple[tuple[int, int], float]:
@@ -318,14 +330,17 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
                         chunk_observations: int = 16384, batch_tracks: int = 512,
                         progress: bool = True, turns: dict[str, int] | None = None,
                         feature_memo: FeatureMemo | None = None,
-                        timings: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+                        timings: dict | None = None, remote: "RemoteRefiner | None" = None
+                        ) -> tuple[np.ndarray, np.ndarray]:
     """Refined locations `(N, 2)` and variances `(N,)` (px^2; 0 for references) of the observations
     `(image_id (N,), locations (N, 2))` in original-image pixels. Features are computed at most at
     `max_edge` pixels; images are processed per chunk of at most `chunk_observations` observations.
     `turns` (name -> quarter turns, `dfsfm.sfm.orientation`) turns those images upright first: the
     refiner, like the matchers, compares upright patches. `feature_memo` (a `FeatureMemo`, filled
     here; a new one of 4 GB when None) keeps the images' feature maps for later chunks and for later
-    calls with the same network (refinement iterations, benchmark rows)."""
+    calls with the same network (refinement iterations, benchmark rows). With `remote` (a
+    `RemoteRefiner`) the chunks run on an engine's workers (`dfsfm.sfm.engine`), the same chunks
+    with the same result; `feature_memo` then counts the workers' feature computations."""
     feature_memo = FeatureMemo() if feature_memo is None else feature_memo
     turn_of = {n: turns[n] % 4 for n in image_names.values() if turns and turns.get(n, 0) % 4}
     if turn_of:
@@ -345,7 +360,7 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
                 locations[sel] = rotate_points(locations[sel], turn_of[name], (w, h))
         refined, variance = refine_observations(net, load_image, image_names, image_id, locations, segments,
                                                 device, max_edge, chunk_observations, batch_tracks, progress,
-                                                feature_memo=feature_memo, timings=timings)
+                                                feature_memo=feature_memo, timings=timings, remote=remote)
         for iid, size in sizes.items():
             sel = image_id == iid
             refined[sel] = unrotate_points(refined[sel], turn_of[image_names[iid]], size)
@@ -354,70 +369,198 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
     variance = np.zeros(len(locations))
     net = net.to(device)
     segments = by_reference_image(segments, np.asarray(image_id))
+    spans = list(_chunks(segments, chunk_observations))
     total = int(segments.valid.sum())
     bar = tqdm(total=total, desc="refining tracks", unit="obs", disable=not progress)
-    for s0, s1 in _chunks(segments, chunk_observations):
-        seg = segments.obs[s0:s1]
-        valid = seg >= 0
-        S, V = seg.shape
-        # per slot (segment, view): its image, its location in that image's feature map and the
-        # map / original-image scale; padding slots keep image -1
-        slot_img = np.where(valid, image_id[np.maximum(seg, 0)], -1)
-        loc_full = np.zeros((S, V, 2))
-        scale_full = np.ones((S, V))
-        maps = {}
-        for iid in np.unique(slot_img[valid]):
-            fmap, s = feature_memo.features(net, load_image, image_names[int(iid)], max_edge, device, timings)
-            maps[int(iid)] = fmap
-            at = slot_img == iid
-            loc_full[at] = (locations[seg[at]] + 0.5) * s - 0.5
-            scale_full[at] = s
-        loc_t = torch.as_tensor(loc_full, dtype=torch.float32, device=device)
-        valid_t = torch.as_tensor(valid, device=device)
-        # batches of segments of similar length, each cut to its longest: short tracks (most of
-        # them) are not padded to the longest track of the chunk
-        K = net.w * net.w
-        cand_mean = torch.zeros(S, K, max(V - 1, 1), 2, dtype=torch.float64)
-        cand_var = torch.zeros(S, K, max(V - 1, 1), dtype=torch.float64)
-        cand_cost = torch.zeros(S, K, max(V - 1, 1), dtype=torch.float64)
-        lengths = valid.sum(1)
-        order = np.argsort(lengths, kind="stable")
-        offsets = None
-        for b0 in range(0, S, batch_tracks):
-            sel = order[b0:b0 + batch_tracks]
-            vb = int(lengths[sel].max())
-            sel_t = torch.as_tensor(sel, device=device)
-            if hasattr(net, "match_maps"):  # the learned refiner samples its patches itself
-                out = net.match_maps(maps, slot_img[sel, :vb], loc_t[sel_t, :vb], valid_t[sel_t, :vb])
-            else:
-                batch = gather_patches(maps, slot_img[sel, :vb], loc_t[sel_t, :vb], net.p)
-                out = net.match(batch, loc_t[sel_t, :vb], valid_t[sel_t, :vb], tokens=True)
-            cand_mean[sel, :, :vb - 1] = out.candidate_mean.cpu().double()
-            cand_var[sel, :, :vb - 1] = out.candidate_variance.cpu().double()
-            cand_cost[sel, :, :vb - 1] = out.candidate_cost.cpu().double()
-            offsets = out.candidate_offsets.cpu()
-            bar.update(int(lengths[sel].sum()))
-        # the reference candidate of a track: the smallest search cost summed over all its segments
-        track = torch.as_tensor(segments.track[s0:s1] - segments.track[s0])
-        n_tracks = int(track.max()) + 1
-        per_track = torch.zeros(n_tracks, cand_cost.shape[1], dtype=torch.float64)
-        per_track.index_add_(0, track, cand_cost.sum(-1))
-        best = per_track.argmin(1)[track]  # (S,)
-        rows = torch.arange(S)
-        q_off = cand_mean[rows, best].numpy()  # (S, Q, 2)
-        q_var = cand_var[rows, best].numpy()  # (S, Q)
-        r_off = offsets[best].double().numpy()  # (S, 2)
-        sc = scale_full[:, 0]
-        ref_loc = loc_full.reshape(S, V, 2)[:, 0] + r_off
-        refined[seg[:, 0]] = (ref_loc + 0.5) / sc[:, None] - 0.5
-        qv = valid[:, 1:]
-        q_obs = seg[:, 1:][qv]
-        q_sc = scale_full[:, 1:][qv]
-        q_loc = loc_full.reshape(S, V, 2)[:, 1:][qv] + q_off[qv]
-        refined[q_obs] = (q_loc + 0.5) / q_sc[:, None] - 0.5
-        variance[q_obs] = q_var[qv] / q_sc ** 2
+    if remote is not None:  # the chunks on the engine's workers
+        results = remote.refine(spans, segments, image_names, image_id, locations, feature_memo, timings, bar)
+    else:
+        results = (refine_chunk(net, *chunk_features(net, load_image, image_names, image_id, segments.obs[s0:s1],
+                                                     feature_memo, max_edge, device, timings),
+                                segments.obs[s0:s1], segments.track[s0:s1], image_id, locations, device,
+                                batch_tracks, bar.update) for s0, s1 in spans)
+    for ref_obs, ref_xy, q_obs, q_xy, q_var in results:
+        refined[ref_obs] = ref_xy
+        refined[q_obs] = q_xy
+        variance[q_obs] = q_var
     bar.close()
     return refined, variance
+
+
+def chunk_features(net, load_image, image_names: dict[int, str], image_id: np.ndarray, seg: np.ndarray,
+                   feature_memo: FeatureMemo, max_edge: int, device, timings: dict | None = None
+                   ) -> tuple[dict[int, FeatureMap], dict[int, float]]:
+    """The feature maps `{image id: FeatureMap}` and their scales `{image id: map / image}` of the
+    images of a chunk's segments `seg (S, V)` (observation indices, -1 padding), from `feature_memo`."""
+    valid = seg >= 0
+    maps, scales = {}, {}
+    for iid in np.unique(image_id[seg[valid]]):
+        maps[int(iid)], scales[int(iid)] = feature_memo.features(net, load_image, image_names[int(iid)], max_edge,
+                                                                 device, timings)
+    return maps, scales
+
+
+@torch.inference_mode()
+def refine_chunk(net, maps: dict, scales: dict, seg: np.ndarray, track: np.ndarray, image_id: np.ndarray,
+                 locations: np.ndarray, device="cpu", batch_tracks: int = 512, on_batch=None):
+    """One chunk of `refine_observations`: segments `seg (S, V)` (observation indices, the reference
+    first, -1 padding) of whole tracks `track (S,)` refined on the feature maps `maps` of scales
+    `scales` (`chunk_features`); `image_id (N,)` and `locations (N, 2)` are all observations'. Returns
+    `(reference observations, their locations (R, 2), query observations, their locations (Q, 2),
+    their variances (Q,))`, in original-image pixels. `on_batch(n)` is told the observations of each
+    finished batch. The same chunk gives the same result in any process."""
+    valid = seg >= 0
+    S, V = seg.shape
+    # per slot (segment, view): its image, its location in that image's feature map and the
+    # map / original-image scale; padding slots keep image -1
+    slot_img = np.where(valid, image_id[np.maximum(seg, 0)], -1)
+    loc_full = np.zeros((S, V, 2))
+    scale_full = np.ones((S, V))
+    for iid in np.unique(slot_img[valid]):
+        s = scales[int(iid)]
+        at = slot_img == iid
+        loc_full[at] = (locations[seg[at]] + 0.5) * s - 0.5
+        scale_full[at] = s
+    loc_t = torch.as_tensor(loc_full, dtype=torch.float32, device=device)
+    valid_t = torch.as_tensor(valid, device=device)
+    # batches of segments of similar length, each cut to its longest: short tracks (most of
+    # them) are not padded to the longest track of the chunk
+    K = net.w * net.w
+    cand_mean = torch.zeros(S, K, max(V - 1, 1), 2, dtype=torch.float64)
+    cand_var = torch.zeros(S, K, max(V - 1, 1), dtype=torch.float64)
+    cand_cost = torch.zeros(S, K, max(V - 1, 1), dtype=torch.float64)
+    lengths = valid.sum(1)
+    order = np.argsort(lengths, kind="stable")
+    offsets = None
+    for b0 in range(0, S, batch_tracks):
+        sel = order[b0:b0 + batch_tracks]
+        vb = int(lengths[sel].max())
+        sel_t = torch.as_tensor(sel, device=device)
+        if hasattr(net, "match_maps"):  # the learned refiner samples its patches itself
+            out = net.match_maps(maps, slot_img[sel, :vb], loc_t[sel_t, :vb], valid_t[sel_t, :vb])
+        else:
+            batch = gather_patches(maps, slot_img[sel, :vb], loc_t[sel_t, :vb], net.p)
+            out = net.match(batch, loc_t[sel_t, :vb], valid_t[sel_t, :vb], tokens=True)
+        cand_mean[sel, :, :vb - 1] = out.candidate_mean.cpu().double()
+        cand_var[sel, :, :vb - 1] = out.candidate_variance.cpu().double()
+        cand_cost[sel, :, :vb - 1] = out.candidate_cost.cpu().double()
+        offsets = out.candidate_offsets.cpu()
+        if on_batch is not None:
+            on_batch(int(lengths[sel].sum()))
+    # the reference candidate of a track: the smallest search cost summed over all its segments
+    track = torch.as_tensor(track - track[0])
+    n_tracks = int(track.max()) + 1
+    per_track = torch.zeros(n_tracks, cand_cost.shape[1], dtype=torch.float64)
+    per_track.index_add_(0, track, cand_cost.sum(-1))
+    best = per_track.argmin(1)[track]  # (S,)
+    rows = torch.arange(S)
+    q_off = cand_mean[rows, best].numpy()  # (S, Q, 2)
+    q_var = cand_var[rows, best].numpy()  # (S, Q)
+    r_off = offsets[best].double().numpy()  # (S, 2)
+    sc = scale_full[:, 0]
+    ref_loc = loc_full.reshape(S, V, 2)[:, 0] + r_off
+    qv = valid[:, 1:]
+    q_sc = scale_full[:, 1:][qv]
+    q_loc = loc_full.reshape(S, V, 2)[:, 1:][qv] + q_off[qv]
+    return (seg[:, 0], (ref_loc + 0.5) / sc[:, None] - 0.5, seg[:, 1:][qv], (q_loc + 0.5) / q_sc[:, None] - 0.5,
+            q_var[qv] / q_sc ** 2)
+
+
+class ChunkRefiner:
+    """What an engine's worker holds for refinement (`RemoteRefiner`): the refiner of `settings`
+    (loaded once, on `settings.device`), its own `FeatureMemo` of `memory_bytes` over the run's
+    feature store `store` (None: none), and the run's images by path (`paths`), turned upright as
+    `turns` says. `features(name)` computes (and stores) one image's map, `refine(span, ...)` one
+    chunk of `refine_observations`; both return what the worker's memo did since the last call."""
+
+    def __init__(self, settings: "RefineSettings", paths: dict[str, str], turns: dict[str, int] | None, store,
+                 memory_bytes: int):
+        self.settings = settings
+        self.net = load_configured_refiner(settings).to(settings.device)
+        self.memo = FeatureMemo(memory_bytes, settings.precision, store=store)
+        self.paths = paths
+        self.turns = {n: k % 4 for n, k in (turns or {}).items() if k % 4}
+        self._counted = ({}, {}, 0)
+
+    def load(self, name: str) -> np.ndarray:
+        from ..data.images import load_image
+
+        image = load_image(self.paths[name])
+        if self.turns.get(name):
+            from .orientation import rotate_image
+
+            image = rotate_image(image, self.turns[name])
+        return image
+
+    def counts(self) -> dict:
+        """The memo's computations and reads per image, and its dropped maps, since the last call."""
+        computed, read, dropped = self._counted
+        out = {"computed": {n: c - computed.get(n, 0) for n, c in self.memo.computed.items() if c > computed.get(n, 0)},
+               "from_store": {n: c - read.get(n, 0) for n, c in self.memo.from_store.items() if c > read.get(n, 0)},
+               "dropped": self.memo.dropped - dropped,
+               "stores": [str(st.folder) for st in self.memo._stores.values()]}
+        self._counted = (dict(self.memo.computed), dict(self.memo.from_store), self.memo.dropped)
+        return out
+
+    @torch.inference_mode()
+    def features(self, name: str) -> dict:
+        s = self.settings
+        self.memo.features(self.net, self.load, name, s.max_edge, s.device)
+        return self.counts()
+
+    @torch.inference_mode()
+    def refine(self, span: tuple[int, int], obs: np.ndarray, track: np.ndarray, image_id: np.ndarray,
+               locations: np.ndarray, image_names: dict[int, str]):
+        s = self.settings
+        s0, s1 = span
+        seg = obs[s0:s1]
+        maps, scales = chunk_features(self.net, self.load, image_names, image_id, seg, self.memo, s.max_edge, s.device)
+        out = refine_chunk(self.net, maps, scales, seg, track[s0:s1], image_id, locations, s.device, s.batch_tracks)
+        return out, self.counts()
+
+
+def chunk_refiner(settings: "RefineSettings", paths: dict[str, str], turns: dict[str, int] | None, store,
+                  memory_bytes: int) -> ChunkRefiner:
+    """A worker's `ChunkRefiner` (the `build` of `RemoteRefiner`'s `Work`)."""
+    return ChunkRefiner(settings, paths, turns, store, memory_bytes)
+
+
+class RemoteRefiner:
+    """Refinement's chunks on an engine's workers (`dfsfm.sfm.engine`): each worker builds a
+    `ChunkRefiner` from `args` (`chunk_refiner`) once and keeps it for every iteration. With a
+    feature store (`store`), each image's features are first computed by one worker (one image per
+    task) and written to the store, and the chunks read them back memory-mapped: each image is
+    computed once, as in a local run. Without one, each worker computes the maps its chunks need."""
+
+    def __init__(self, engine, args: tuple, store: bool):
+        from .engine import Work
+
+        self.engine, self.work, self.store = engine, Work("refiner", chunk_refiner, args), bool(store)
+        self.stored: set[str] = set()  # images whose features are in the store
+
+    def refine(self, spans: list[tuple[int, int]], segments: Segments, image_names: dict[int, str],
+               image_id: np.ndarray, locations: np.ndarray, memo: FeatureMemo, timings: dict | None, bar) -> list:
+        """`refine_chunk`'s result of every span of `segments`, in order; the workers' feature counts
+        go to `memo`, the seconds the features took (wall clock) to `timings["features"]`."""
+        image_id = np.ascontiguousarray(image_id, np.int64)
+        if self.store:
+            used = np.unique(image_id[segments.obs[segments.valid]])
+            todo = [image_names[int(i)] for i in used if image_names[int(i)] not in self.stored]
+            t0 = time.perf_counter()
+            for _, counts in tqdm(self.engine.map(self.work, "features", todo), total=len(todo),
+                                  desc="refiner features", unit="img", disable=bar.disable or not todo):
+                memo.add_worker_counts(counts)
+            self.stored.update(todo)
+            if timings is not None and todo:
+                timings["features"] = timings.get("features", 0.0) + time.perf_counter() - t0
+        sizes = [int(segments.valid[s0:s1].sum()) for s0, s1 in spans]
+        results: list = [None] * len(spans)
+        shared = (segments.obs, segments.track, image_id, np.ascontiguousarray(locations, np.float64), image_names)
+        for k, (out, counts) in self.engine.map(self.work, "refine", spans, shared):
+            results[k] = out
+            memo.add_worker_counts(counts)
+            bar.update(sizes[k])
+        return results
 
 
 SHIFT_BINS_PX = np.arange(0.0, 8.01, 0.25)  # the histogram of keypoint shifts in summary.json
@@ -550,7 +693,7 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
                    num_threads: int = -1, progress: bool = True, turns: dict[str, int] | None = None,
                    refine_distortion: bool = True, feature_memo: "FeatureMemo | None" = None,
                    principal_point: "PrincipalPointSettings | None" = None,
-                   uncertainty: list | None = None) -> list[dict]:
+                   uncertainty: list | None = None, remote: RemoteRefiner | None = None) -> list[dict]:
     """Refine reconstruction `rec` in place; writes `out_dir/refined_iter<k>/` after each iteration
     and returns per-iteration statistics. `db_path` (or None) gives TA its correspondence graph;
     `turns` the quarter turns that make images upright (see `refine_observations`);
@@ -559,7 +702,8 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
     adjustments refine the principal points (`cameras.principal_point_choice`, in the last
     iteration; `refine` in every one; default: held);
     each iteration's refined observations and their uncertainty are appended to `uncertainty`
-    (`dfsfm.sfm.uncertainty.iteration_record`) when it is a list.
+    (`dfsfm.sfm.uncertainty.iteration_record`) when it is a list. `remote` (a `RemoteRefiner`) runs
+    the refiner's chunks on an engine's workers; bundle and topology adjustment stay here.
     An iteration after the first that leaves no 3D point ends the
     loop: the last entry's `stopped` says so, `rec` then holds no 3D point and `refined_iter<k>/` of that
     entry is the result; the first iteration leaving none raises `RefinementError`."""
@@ -616,7 +760,7 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
                     xy, variance = refine_observations(net, load_image, names, obs.image_id, inp, segments,
                                                 settings.device, settings.max_edge, settings.chunk_observations,
                                                 settings.batch_tracks, progress, turns, feature_memo=memo,
-                                                timings=split)
+                                                timings=split, remote=remote)
                 split["refiner"] -= split.get("features", 0.0)  # the network's matching, features apart
                 if memo.dropped and memo.store_root is None and not warned_memory:
                     warned_memory = True
