@@ -39,6 +39,7 @@ template: |-
   Run
     seed=0                   random seed of the run
     num_threads=-1           COLMAP threads (-1: all cores)
+    engine=local|ray         ray: matching and refinement on Ray workers (docs/cluster.md)
 
   Examples
     python sfm.py images=path/to/photos output=outputs/myscene
