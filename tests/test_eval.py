@@ -118,6 +118,8 @@ def test_rerun_reuses_finished_runs_and_config_changes_rerun(tiny, tmp_path):
     assert run_key(method_config(eval_config(overrides), []), unit)[:12] in row["run_dir"]
     shared = eval_config(overrides + [f"match_cache={tmp_path}/matches"])  # where matches are kept: same run
     assert run_key(method_config(shared, []), unit)[:12] in row["run_dir"]
+    on_ray = eval_config(overrides + ["engine=ray", "engine.num_workers=2"])  # the same model on a cluster
+    assert run_key(method_config(on_ray, []), unit)[:12] in row["run_dir"]
     with pytest.raises(EvalError, match="benchmark.only: 'kitchen' is not a scene or bag"):
         evaluate(eval_config(overrides + ["benchmark.only=kitchen"]), progress=False)
 

@@ -50,7 +50,7 @@ CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 # Keys of the eval config that are not options of an SfM run, or do not change its result (left
 # out of the run's cache key).
 EVAL_ONLY_KEYS = ("dataset", "methods", "benchmark", "output", "images", "demo", "verbose", "num_threads",
-                  "task", "tracks", "perf", "match_cache", "report")
+                  "task", "tracks", "perf", "match_cache", "report", "engine")  # engine: where, not what
 # Dotted sfm options that change how a run computes, not what it computes (left out of the key too).
 NEUTRAL_KEYS = ("refine.feature_store",)
 KEY_VERSION = 3  # bump when the way a run is made changes without a config change
