@@ -17,6 +17,11 @@ from dfsfm.sfm.pairs import (AutoPairs, ExhaustivePairs, GlobalDescriptor, Retri
                              sequential_pairs, spherical_kmeans, vlad)
 
 CONF = Path(__file__).resolve().parents[1] / "conf" / "pairs"
+# similarities of four images a-d: each row's order of the others is what the retrieval tests rank by
+SIM4 = np.array([[9, 5, 1, 0],
+                 [5, 9, 4, 1],
+                 [1, 4, 9, 2],
+                 [0, 1, 2, 9]], float)
 
 
 def assert_canonical(pairs, names):
@@ -76,10 +81,7 @@ def test_sequential_uses_natural_order_not_input_order():
 
 def test_pairs_from_similarity_top_k_union_and_ties():
     names = ["a", "b", "c", "d"]
-    sim = np.array([[9, 5, 1, 0],
-                    [5, 9, 4, 1],
-                    [1, 4, 9, 2],
-                    [0, 1, 2, 9]], float)
+    sim = SIM4
     assert pairs_from_similarity(sim, names, 1) == [("a", "b"), ("b", "c"), ("c", "d")]
     assert pairs_from_similarity(sim, names, 10) == exhaustive_pairs(names)  # min(top_k, n - 1)
     ties = np.ones((4, 4))
@@ -270,10 +272,7 @@ def test_smallest_top_k():
     from dfsfm.eval.pair_recall import smallest_top_k
 
     names = ["a", "b", "c", "d"]
-    sim = np.array([[9, 5, 1, 0],
-                    [5, 9, 4, 1],
-                    [1, 4, 9, 2],
-                    [0, 1, 2, 9]], float)
+    sim = SIM4
     used = {frozenset(p) for p in [("a", "b"), ("c", "d"), ("a", "d")]}
     # a-b and c-d at top 1 (b's first is a, d's first is c); a-d needs top 3 (d's list: c, b, a)
     assert smallest_top_k(sim, names, used, 0.6) == 1

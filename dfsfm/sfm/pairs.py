@@ -303,12 +303,13 @@ class VLADDescriptors:
         return self.describe_indexed(len(images), images.__getitem__)
 
 
-def collection_descriptors(images: Sequence[np.ndarray] | Iterable[np.ndarray],
+def collection_descriptors(n: int, image: Callable[[int], np.ndarray],
                            describe: "GlobalDescriptor | VLADDescriptors") -> np.ndarray:
-    """``(n, D)`` unit descriptors of `images` with a per-image `GlobalDescriptor` or a `VLADDescriptors`."""
+    """``(n, D)`` unit descriptors of the `n` images ``image(0) .. image(n - 1)`` (each loaded once, as
+    they are needed) with a per-image `GlobalDescriptor` or a `VLADDescriptors`."""
     if isinstance(describe, VLADDescriptors):
-        return describe.describe(images)
-    out = [describe(im) for im in images]
+        return describe.describe_indexed(n, image)
+    out = [describe(image(i)) for i in range(n)]
     return np.stack(out) if out else np.zeros((0, 64), np.float32)
 
 
@@ -332,9 +333,7 @@ def global_descriptors(images: Sequence[str | os.PathLike | np.ndarray],
     """``(n, D) float32`` unit-norm descriptors of images given as arrays or file paths (D = 64 for a
     `GlobalDescriptor`, the default; ``64 * centres`` for `VLADDescriptors`)."""
     describe = describe or GlobalDescriptor()
-    if isinstance(describe, VLADDescriptors):
-        return describe.describe_indexed(len(images), lambda i: _as_image(images[i]))
-    return collection_descriptors([_as_image(im) for im in images], describe)
+    return collection_descriptors(len(images), lambda i: _as_image(images[i]), describe)
 
 
 def _as_image(image: str | os.PathLike | np.ndarray) -> np.ndarray:
@@ -497,10 +496,7 @@ class RetrievalPairs(PairSelector):
         """``(n, D)`` unit descriptors of the images `names`, in their order (query-expanded)."""
         if self._describe is None:
             self._describe = make_descriptor(**self.options)
-        if isinstance(self._describe, VLADDescriptors):  # loads images as it goes, not all at once
-            desc = self._describe.describe_indexed(len(names), lambda i: image_loader(names[i]))
-        else:
-            desc = collection_descriptors((image_loader(name) for name in names), self._describe)
+        desc = collection_descriptors(len(names), lambda i: image_loader(names[i]), self._describe)
         return query_expansion(desc, self.query_expansion)
 
     def similarity(self, names: Sequence[str], image_loader: ImageLoader) -> np.ndarray:
