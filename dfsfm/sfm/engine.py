@@ -7,7 +7,7 @@ image features (one image per task, written to the feature store) and refinement
 driver. A chunk computes the same thing wherever it runs, in the same precision, so a cluster run
 builds the same model as a local one.
 
-A stage describes its worker as a `Work`: a module-level `build` function and picklable `args`
+A stage describes its worker as a `Work`: a module-level `build` function or class and picklable `args`
 that make the object one worker holds (the matcher, the refiner: loaded once per worker, kept for
 later calls); `Engine.map(work, method, items, shared)` calls `method(item, *shared)` on it for
 every item and yields `(index, result)` as results come in (the local engine: in order, on the
@@ -74,7 +74,7 @@ class EngineSettings:
 @dataclass(frozen=True)
 class Work:
     """What one worker holds for a stage: `build(*args)` makes it, once per worker. `build` is a
-    module-level function (Ray imports it by name on the workers); `args` must pickle. `key` names
+    module-level function or class (Ray imports it by name on the workers); `args` must pickle. `key` names
     the worker pool (e.g. "matcher", "refiner"): later calls with the same key reuse its workers."""
 
     key: str

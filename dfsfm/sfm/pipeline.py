@@ -156,8 +156,13 @@ class ChunkMatcher:
 
             return [(None, f"{type(e).__name__}: {e}", traceback.format_exc())]
 
+    @property
+    def batch_size(self) -> int:
+        """Pairs per network call: the matcher's `batch_size` (1 without one)."""
+        return max(1, int(getattr(self.matcher, "batch_size", 1) or 1))
+
     def match(self, chunk) -> list:
-        batch = max(1, int(getattr(self.matcher, "batch_size", 1) or 1))
+        batch = self.batch_size
         return [r for k in range(0, len(chunk), batch) for r in self._guarded(chunk[k:k + batch])]
 
 
@@ -212,7 +217,7 @@ def match_pairs(cfg: DictConfig, images: ImageSet, pairs: list[tuple[str, str]],
     failed: dict = {}  # job -> error of a pair the matcher could not match
 
     def match_into(cache, todo, desc):
-        batch = max(1, int(getattr(matcher, "batch_size", 1) or 1))
+        batch = local.batch_size
         # a worker's chunk is whole batches: the network sees the batches a local run gives it
         step = batch * -(-engine.settings.chunk_pairs // batch) if engine.distributed else batch
         chunks = chunked(todo, step)

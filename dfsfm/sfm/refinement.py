@@ -519,15 +519,9 @@ class ChunkRefiner:
         return out, self.counts()
 
 
-def chunk_refiner(settings: "RefineSettings", paths: dict[str, str], turns: dict[str, int] | None, store,
-                  memory_bytes: int) -> ChunkRefiner:
-    """A worker's `ChunkRefiner` (the `build` of `RemoteRefiner`'s `Work`)."""
-    return ChunkRefiner(settings, paths, turns, store, memory_bytes)
-
-
 class RemoteRefiner:
     """Refinement's chunks on an engine's workers (`dfsfm.sfm.engine`): each worker builds a
-    `ChunkRefiner` from `args` (`chunk_refiner`) once and keeps it for every iteration. With a
+    `ChunkRefiner` from `args` once and keeps it for every iteration. With a
     feature store (`store`), each image's features are first computed by one worker (one image per
     task) and written to the store, and the chunks read them back memory-mapped: each image is
     computed once, as in a local run. Without one, each worker computes the maps its chunks need."""
@@ -535,7 +529,7 @@ class RemoteRefiner:
     def __init__(self, engine, args: tuple, store: bool):
         from .engine import Work
 
-        self.engine, self.work, self.store = engine, Work("refiner", chunk_refiner, args), bool(store)
+        self.engine, self.work, self.store = engine, Work("refiner", ChunkRefiner, args), bool(store)
         self.stored: set[str] = set()  # images whose features are in the store
 
     def refine(self, spans: list[tuple[int, int]], segments: Segments, image_names: dict[int, str],
