@@ -43,6 +43,7 @@ perf:                    # task=perf (dfsfm/eval/perf.py): dfsfm and COLMAP SIFT
     options: {seed: 0, width: 640, height: 480, orbit_arc_deg: 360.0, texture: textured}
   scenes: []             # scene folders too, e.g. [../shared/data/lund_door, ../shared/data/mobilebrick]
   repeats: 1             # runs per scene and method; the table gives medians
+  resume: false          # true: keep the rows of runs finished before with the same config (a long series split over several calls)
   methods:               # name -> overrides; ratios are the first method's time over the last's
     dfsfm: []
     sift: [matcher=sift, refine.iterations=0]

@@ -23,11 +23,11 @@ def perf(tmp_path_factory):
                  "perf.synthetic.options={seed: 0, width: 640, height: 480, orbit_arc_deg: 100.0}",
                  "perf.methods.dfsfm=['quantization.r=4','refine.iterations=1','refine.refiner=ncc','report=false','orientation.mode=upright']",
                  "perf.methods.sift=['matcher=sift','refine.iterations=0','report=false']"]
-    return base, run_perf(eval_config(["task=perf"] + overrides), progress=False)
+    return base, run_perf(eval_config(["task=perf"] + overrides), progress=False), overrides
 
 
 def test_every_run_is_timed_per_stage_beside_sift(perf):
-    base, result = perf
+    base, result, _ = perf
     rows = result["rows"]
     assert len(rows) == 2 * 2  # 2 sizes x 2 methods
     assert all(r["status"] == "ok" for r in rows), [r["error"] for r in rows]
@@ -43,7 +43,7 @@ def test_every_run_is_timed_per_stage_beside_sift(perf):
 
 
 def test_table_ratios_fits_and_files(perf):
-    _, result = perf
+    _, result, _ = perf
     table = {(e["scene"], e["pairs_mode"]): e for e in result["table"]}
     e = table[("synthetic6", "exhaustive")]
     assert e["ratio"] == pytest.approx(e["dfsfm_seconds"] / e["sift_seconds"])
@@ -124,3 +124,23 @@ def test_kernel_peak_sees_an_allocation_made_while_the_gil_is_held():
     if memory.used != "kernel":
         pytest.skip("no glibc malloc_trim or /proc/self/clear_refs here")
     assert total == 200 * 2 ** 20 // 8 and memory.added >= 150 * 2 ** 20
+
+
+def test_resume_keeps_finished_rows_and_reruns_a_changed_config(perf):
+    from dfsfm.eval.perf import ROW_FILE, run_key, run_perf
+
+    base, result, overrides = perf
+    runs = sorted((base / "out" / "perf" / "runs").glob(f"*/*/r0/{ROW_FILE}"))
+    assert len(runs) == 4
+    stamps = {r: (r.parent / "summary.json").stat().st_mtime_ns for r in runs}
+    again = run_perf(eval_config(["task=perf", "perf.resume=true"] + overrides), progress=False)
+    assert [r["wall_seconds"] for r in again["rows"]] == [r["wall_seconds"] for r in result["rows"]]
+    assert again["table"] == result["table"]
+    assert stamps == {r: (r.parent / "summary.json").stat().st_mtime_ns for r in runs}  # nothing ran
+    # a row is kept only for the same config
+    cfg = eval_config(["task=perf"] + overrides)
+    a, b = cfg.copy(), cfg.copy()
+    a.perf.repeats = 2  # the evaluation's own options are not the run's
+    assert run_key(a) == run_key(cfg)
+    b.num_threads = 7
+    assert run_key(b) != run_key(cfg)

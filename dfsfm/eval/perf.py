@@ -10,6 +10,7 @@ scene, ratios, fits, machine), ``perf.json`` and ``perf.png``.
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import json
 import logging
@@ -31,6 +32,9 @@ log = logging.getLogger("dfsfm")
 
 COARSE_STAGES = ("inputs", "pairs", "orientation", "matching", "filtering", "quantization", "database",
                  "verification", "mapping")
+# sections of a method's config that are the evaluation's, not the run's (left out of the resume key)
+PERF_NEUTRAL_KEYS = ("dataset", "methods", "benchmark", "demo", "task", "tracks", "perf", "verbose")
+ROW_FILE = "perf_row.json"  # a finished run's row and config key, for perf.resume
 
 
 def machine() -> dict:
@@ -89,6 +93,7 @@ def run_perf(cfg: DictConfig, progress: bool = True) -> dict:
     if not methods:
         raise EvalError("perf.methods is empty: give named override lists (e.g. dfsfm: [], sift: [matcher=sift])")
     repeats = int(p.get("repeats", 1))
+    resume = bool(p.get("resume", False))
     if repeats < 1:
         raise EvalError(f"perf.repeats={repeats} must be >= 1")
     out_dir = Path(str(p.get("output") or Path(str(cfg.output)) / "perf")).expanduser()
@@ -110,16 +115,44 @@ def run_perf(cfg: DictConfig, progress: bool = True) -> dict:
             for name in methods:
                 c = configs[(scene["name"], scene["pairs"], str(name))]
                 run = out_dir / "runs" / f"{scene['name']}-{scene['pairs']}" / str(name) / f"r{k}"
-                shutil.rmtree(run, ignore_errors=True)  # cold: no cache, no earlier model
                 c.output = str(run)
                 c.match_cache = None
+                key = run_key(c)
+                done = _finished_row(run, key) if resume else None
+                if done is not None:
+                    log.info("perf: %s (%s pairs), %s, run %d: finished before, row kept (perf.resume)",
+                             scene["name"], scene["pairs"], name, k + 1)
+                    rows.append(done)
+                    continue
+                shutil.rmtree(run, ignore_errors=True)  # cold: no cache, no earlier model
                 log.info("perf: %s (%s pairs), %s, run %d", scene["name"], scene["pairs"], name, k + 1)
-                rows.append(_row(scene, str(name), k, c, run, progress))
+                row = _row(scene, str(name), k, c, run, progress)
+                run.mkdir(parents=True, exist_ok=True)
+                atomic_write_text(run / ROW_FILE, json.dumps({"key": key, "row": row}, indent=1))
+                rows.append(row)
     table = summarize(rows, list(methods))
     fits = growth(rows, list(methods))
     result = {"machine": machine(), "rows": rows, "table": table, "fits": fits}
     result["files"] = write_perf(result, out_dir)
     return result
+
+
+def run_key(cfg: DictConfig) -> str:
+    """What decides a perf run's timings: its resolved config without the evaluation's own sections."""
+    opts = OmegaConf.to_container(cfg, resolve=True)
+    for k in PERF_NEUTRAL_KEYS:
+        opts.pop(k, None)
+    text = json.dumps(opts, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _finished_row(run: Path, key: str) -> dict | None:
+    """The row of a run finished before with the same config (`perf.resume`), else None."""
+    try:
+        saved = json.loads((run / ROW_FILE).read_text())
+    except (OSError, ValueError):
+        return None
+    return saved.get("row") if saved.get("key") == key else None
 
 
 def _row(scene: dict, method: str, repeat: int, cfg: DictConfig, run: Path, progress: bool) -> dict:
