@@ -108,7 +108,7 @@ def test_xfeat_feature_cache_extracts_each_image_once_with_the_same_matches():
     want = [plain.match(*p) for p in pairs]
     distinct = {im.tobytes() for pair in pairs for im in pair}  # a0.copy() (and b0 = a0) by content
     assert len(distinct) == 3 and sum(extracted) == 3  # each distinct image once
-    assert len(cached._features) == 3 and len(plain._features) == 0
+    assert len(cached._feature_cache) == 3 and len(plain._feature_cache) == 0
     for g, w in zip(got, want):
         assert len(g) == len(w) > 50
         np.testing.assert_allclose(g.kpts0, w.kpts0, atol=1e-3)
@@ -116,7 +116,7 @@ def test_xfeat_feature_cache_extracts_each_image_once_with_the_same_matches():
         np.testing.assert_allclose(g.scores, w.scores, atol=1e-4)
     small = XFeatStarMatcher(resize_max=448, feature_cache=2)
     small.match_batch(pairs)
-    assert len(small._features) == 2
+    assert len(small._feature_cache) == 2
     assert cached.config_key() == plain.config_key()  # the cache does not change the matches
     with pytest.raises(ValueError, match="feature_cache"):
         XFeatStarMatcher(feature_cache=-1)
@@ -254,6 +254,25 @@ def test_lightglue_baselines_agree_with_homography(cls):
     assert np.median(err) < 1.5 and np.mean(err < 3.0) > 0.9
 
 
+def test_lightglue_feature_cache_extracts_each_image_once_with_the_same_matches():
+    a0, a1 = homography_pair(288, 384)
+    pairs = [(a0, a1), (a1, a0), (a0.copy(), a1)]
+    cached = AlikedLightGlueMatcher(resize_max=320, max_num_keypoints=512)
+    plain = AlikedLightGlueMatcher(resize_max=320, max_num_keypoints=512, feature_cache=0)
+    extracted = []
+    features = cached._features
+    cached._features = lambda x: extracted.append(len(x)) or features(x)
+    got = cached.match_batch(pairs)
+    assert sum(extracted) == 2 and len(cached._feature_cache) == 2 and len(plain._feature_cache) == 0
+    for g, w in zip(got, [plain.match(*p) for p in pairs]):
+        assert len(g) == len(w) > 50
+        np.testing.assert_allclose(g.kpts0, w.kpts0, atol=1e-3)
+        np.testing.assert_allclose(g.scores, w.scores, atol=1e-4)
+    assert cached.config_key() == plain.config_key()
+    with pytest.raises(ValueError, match="feature_cache"):
+        DiskLightGlueMatcher(feature_cache=-1)
+
+
 # ---- configs ---------------------------------------------------------------------------------------
 @pytest.mark.parametrize("config", ["xfeat_star", "aliked_lightglue", "disk_lightglue", "loftr", "eloftr"])
 def test_matcher_configs_instantiate(config, loftr_checkpoint, tmp_path):
@@ -269,3 +288,40 @@ def test_matcher_configs_instantiate(config, loftr_checkpoint, tmp_path):
     matcher = instantiate(cfg)
     assert matcher.name == config and matcher.resize_max == cfg.resize_max
     assert matcher.min_score == cfg.min_score
+
+
+# ---- ensembles -------------------------------------------------------------------------------------
+def test_ensemble_holds_every_members_matches_and_composes_from_the_group_configs():
+    from hydra import compose, initialize_config_dir
+
+    from dfsfm.sfm.matchers import EnsembleMatcher
+
+    with initialize_config_dir(str(CONF.parent), version_base=None):
+        cfg = compose("sfm", ["matcher=xfeat_aliked", "matcher.members.xfeat_star.resize_max=320",
+                              "matcher.members.aliked_lightglue.resize_max=320",
+                              "matcher.members.aliked_lightglue.max_num_keypoints=1024"])
+    ensemble = instantiate(cfg.matcher)
+    assert isinstance(ensemble, EnsembleMatcher) and ensemble.name == "xfeat_star+aliked_lightglue"
+    assert not ensemble.detector_based and ensemble.batch_size == 4  # a semi-dense member: its cell applies
+    xfeat, aliked = ensemble.members
+    assert isinstance(xfeat, XFeatStarMatcher) and isinstance(aliked, AlikedLightGlueMatcher)
+    view0, view1 = homography_pair(288, 384)
+    (m,) = ensemble.match_batch([(view0, view1)])
+    a, b = xfeat.match(view0, view1), aliked.match(view0, view1)
+    assert len(a) > 50 and len(b) > 50 and len(m) == len(a) + len(b)
+    assert np.array_equal(m.kpts0, np.concatenate([a.kpts0, b.kpts0]))
+    assert np.array_equal(m.scores, np.concatenate([a.scores, b.scores]))
+    assert np.median(transfer_errors(m)) < 2.0
+    # the cache key follows every member
+    other = instantiate(OmegaConf.merge(cfg.matcher, {"members": {"aliked_lightglue": {"max_num_keypoints": 512}}}))
+    assert other.config_key() != ensemble.config_key()
+    assert EnsembleMatcher([aliked]).detector_based
+    with pytest.raises(ValueError, match="at least one member"):
+        EnsembleMatcher({})
+    with pytest.raises(ValueError, match="is not a matcher"):
+        EnsembleMatcher([object()])
+    # an engine's worker puts every member on its device
+    from dfsfm.sfm.pipeline import chunk_matcher
+
+    worker = chunk_matcher(OmegaConf.to_container(cfg.matcher, resolve=True), {}, {}, {}, "cpu")
+    assert [str(m.device) for m in worker.matcher.members] == ["cpu", "cpu"] and worker.batch_size == 4

@@ -11,3 +11,4 @@ nms_radius: 2
 depth_confidence: 0.95     # LightGlue early stopping (-1 disables)
 width_confidence: 0.99     # LightGlue point pruning (-1 disables)
 batch_size: 4              # images per extractor call; LightGlue runs pair by pair
+feature_cache: 256         # images whose keypoints and descriptors are kept: each image is extracted once, not once per pair (0: per pair)

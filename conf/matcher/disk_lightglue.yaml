@@ -10,3 +10,4 @@ detection_threshold: 0.0   # DISK heatmap logit a keypoint must exceed
 depth_confidence: 0.95
 width_confidence: 0.99
 batch_size: 4
+feature_cache: 256         # images whose keypoints and descriptors are kept: each image is extracted once, not once per pair (0: per pair)

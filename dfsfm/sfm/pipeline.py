@@ -172,7 +172,10 @@ def chunk_matcher(matcher_spec: dict, paths: dict[str, str], turns: dict[str, in
     (on `device` when given) over the images at `paths`."""
     spec = dict(matcher_spec)
     if device is not None:
-        spec["device"] = device
+        if "members" in spec:  # an ensemble: each member's device
+            spec["members"] = {k: {**m, "device": device} for k, m in spec["members"].items()}
+        else:
+            spec["device"] = device
     images = ImageSet(Path("."), list(paths), sizes, {n: Path(p) for n, p in paths.items()})
     return ChunkMatcher(instantiate(spec), images.load, turns, sizes)
 

@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -50,6 +51,39 @@ class Matches:
     def select(self, mask_or_index: np.ndarray) -> "Matches":
         """The subset given by a boolean mask ``(M,)`` or an index array."""
         return Matches(self.kpts0[mask_or_index], self.kpts1[mask_or_index], self.scores[mask_or_index])
+
+
+# ---- per-image features -------------------------------------------------------------------------
+class FeatureCache:
+    """What a matcher extracts from one image alone, kept for the `size` most recently used images
+    (0: nothing kept, every pair extracts its own): an image in n pairs is extracted once, not n
+    times. Images are keyed by shape and content."""
+
+    def __init__(self, size: int):
+        if int(size) < 0:
+            raise ValueError(f"feature_cache must be >= 0 (0: extract per pair), got {size}")
+        self.size = int(size)
+        self._items: OrderedDict = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def get(self, images: Sequence[np.ndarray], extract: Callable[[list[np.ndarray]], Iterable[Any]]) -> list:
+        """The features of each of `images`; `extract(list of images)` (one per distinct image not
+        kept) computes the missing ones, in order."""
+        keys = [(im.shape, hashlib.blake2b(np.ascontiguousarray(im).data, digest_size=16).digest())
+                for im in images]
+        found = {k: self._items[k] for k in dict.fromkeys(keys) if k in self._items}
+        todo = [i for i, k in enumerate(keys) if k not in found and keys.index(k) == i]
+        if todo:
+            for i, feats in zip(todo, extract([images[i] for i in todo])):
+                found[keys[i]] = feats
+        for k in keys:  # most recently used last
+            self._items[k] = found[k]
+            self._items.move_to_end(k)
+        while len(self._items) > self.size:
+            self._items.popitem(last=False)
+        return [found[k] for k in keys]
 
 
 # ---- base class ---------------------------------------------------------------------------------
