@@ -257,6 +257,29 @@ def test_sift_baseline_in_the_same_pipeline(textured_scene, tmp_path):
     assert summary["ground_truth"]["max_rotation_error_deg"] < 2.0
 
 
+def test_sift_matches_the_pairs_a_selection_gives_dfsfm(textured_scene, tmp_path):
+    """With retrieval pairs COLMAP's SIFT matches the same pairs as dfsfm (the perf harness compares
+    them so), not all of them; an image name the pairs file cannot carry is a clear error."""
+    import pycolmap
+    from hydra.utils import instantiate
+
+    from dfsfm.sfm.pairs import folder_loader
+
+    cfg = sfm_config(images=str(textured_scene), output=str(tmp_path / "sift"), matcher="sift",
+                     pairs="retrieval", **{"pairs.top_k": 2})
+    summary = run_sfm(cfg, progress=False)
+    names = sorted(p.name for p in (textured_scene / "images").iterdir())
+    want = {tuple(sorted(p)) for p in instantiate(cfg.pairs)(names, folder_loader(textured_scene / "images"))}
+    assert 8 <= len(want) < 28 and summary["pairs"] == len(want)
+    with pycolmap.Database.open(str(tmp_path / "sift" / "database.db")) as db:
+        ids = {im.image_id: im.name for im in db.read_all_images()}
+        matched = {tuple(sorted((ids[a], ids[b]))) for a in ids for b in ids if a < b and db.exists_matches(a, b)}
+    assert matched <= want and len(matched) >= len(want) - 2
+    with pytest.raises(ValueError, match="whitespace"):
+        colmap.sift_database(tmp_path / "x.db", textured_scene / "images", ["a b.png"], True, None, 640, None, 1,
+                             pairs=[("a b.png", "c.png")])
+
+
 def test_a_wrong_model_disagrees_with_the_verified_pairs(coarse_run, capsys):
     """The coarse model explains its verified pairs (and the run says so, with no warning);
     the same model with three of its eight cameras pitched by 10 degrees (wrong poses, as a model

@@ -10,6 +10,8 @@ Poses are `cam_from_world` (`dfsfm.geometry.Pose`), as in COLMAP.
 
 from __future__ import annotations
 
+import os
+import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -397,14 +399,23 @@ def map_global(db_path: str | Path, image_dir: str | Path, out_dir: str | Path, 
 def sift_database(db_path: str | Path, image_dir: str | Path, names: list[str], single_camera: bool,
                   max_num_features: int | None, max_image_size: int, ransac_max_error: float | None,
                   num_threads: int, sequential_overlap: int | None = None,
-                  known_cameras: dict[str, Camera] | None = None) -> dict[str, tuple[int, int]]:
+                  known_cameras: dict[str, Camera] | None = None,
+                  pairs: list[tuple[str, str]] | None = None) -> dict[str, tuple[int, int]]:
     """COLMAP's own SIFT extraction + matching + verification into a new database (the
     detector-based baseline; the ground-truth tracks of `dfsfm.sfm.real_tracks`). None keeps
     COLMAP's default for `max_num_features` / `ransac_max_error`. With `known_cameras` (name ->
     PINHOLE camera of the image's size) each image gets its own camera holding it, with a prior
-    focal length. Returns name -> (image_id, camera_id); `ValueError` names an image COLMAP could
-    not read or read at another size."""
+    focal length. Pairs: all of them, `sequential_overlap` neighbours, or the given `pairs` (image
+    names; COLMAP reads them from a text file, so these names may hold no whitespace). Returns name
+    -> (image_id, camera_id); `ValueError` names an image COLMAP could not read or read at another
+    size, or one whose name the pairs file cannot carry."""
     db_path = Path(db_path)
+    if pairs is not None:
+        odd = next((n for pair in pairs for n in pair if not n or any(c.isspace() for c in n)), None)
+        if odd is not None:
+            raise ValueError(f"{Path(image_dir) / odd}: matcher=sift with a pair selection reads the pairs from "
+                             f"a text file, which cannot carry an image name with whitespace (rename the image, "
+                             f"or use pairs=exhaustive)")
     if db_path.exists():
         db_path.unlink()
     reader = pycolmap.ImageReaderOptions()
@@ -438,7 +449,18 @@ def sift_database(db_path: str | Path, image_dir: str | Path, names: list[str], 
     verif.ransac.random_seed = 0
     match = pycolmap.FeatureMatchingOptions()
     match.num_threads = int(num_threads)
-    if sequential_overlap:
+    if pairs is not None:
+        pairing = pycolmap.ImportedPairingOptions()
+        fd, pairs_file = tempfile.mkstemp(prefix=".pairs-", suffix=".txt", dir=db_path.parent)
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as f:
+                f.writelines(f"{a} {b}\n" for a, b in pairs)
+            pairing.match_list_path = pairs_file
+            pycolmap.match_image_pairs(str(db_path), matching_options=match, pairing_options=pairing,
+                                       verification_options=verif, device=pycolmap.Device.cpu)
+        finally:
+            os.unlink(pairs_file)
+    elif sequential_overlap:
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = int(sequential_overlap)
         pycolmap.match_sequential(str(db_path), matching_options=match, pairing_options=pairing,

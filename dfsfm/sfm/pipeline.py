@@ -317,12 +317,23 @@ def coarse_sfm(cfg: DictConfig, settings: RunSettings, images: ImageSet, out: Pa
 
     if matcher_name == "sift":
         ransac_px = verification.max_error_px(cell)
+        pairs_mode = cfg.pairs.get("_target_", "").rsplit(".", 1)[-1]
+        n_all = len(images.names) * (len(images.names) - 1) // 2
+        selected = None  # retrieval (or auto above its threshold): COLMAP matches the same pairs as dfsfm
+        if pairs_mode not in ("ExhaustivePairs", "SequentialPairs"):
+            with stages.stage("pairs"):
+                selected = instantiate(cfg.pairs)(images.names, images.load)
+            if len(selected) == n_all:
+                selected = None  # every pair: exhaustive matching
         with stages.stage("matching"):
-            pairs_mode = cfg.pairs.get("_target_", "").rsplit(".", 1)[-1]
-            colmap.sift_database(db_path, images.image_dir, images.names, summary["cameras"]["mode"] == "single",
-                                 cfg.matcher.max_num_features, cfg.matcher.resize_max, ransac_px, cfg.num_threads,
-                                 sequential_overlap=cfg.pairs.window if pairs_mode == "SequentialPairs" else None)
-        summary["pairs"] = len(images.names) * (len(images.names) - 1) // 2
+            try:
+                colmap.sift_database(db_path, images.image_dir, images.names, summary["cameras"]["mode"] == "single",
+                                     cfg.matcher.max_num_features, cfg.matcher.resize_max, ransac_px, cfg.num_threads,
+                                     sequential_overlap=cfg.pairs.window if pairs_mode == "SequentialPairs" else None,
+                                     pairs=selected)
+            except ValueError as e:
+                raise SfMError(str(e)) from e
+        summary["pairs"] = n_all if selected is None else len(selected)
     else:
         with stages.stage("pairs"):
             selector = instantiate(cfg.pairs)
