@@ -21,7 +21,7 @@ template: |-
     match_cache=DIR          the match cache (default <output>/cache); runs may share one
     report=false             no report.html
   Matching
-    matcher=xfeat_star|loftr|eloftr|aliked_lightglue|disk_lightglue|xfeat_aliked|sift   (conf/matcher/)
+    matcher=xfeat_star|loftr|eloftr|aliked_lightglue|disk_lightglue|xfeat_aliked|sift  (conf/)
     matcher.weights=PATH     loftr, eloftr: a local checkpoint (required; nothing is downloaded)
     pairs=exhaustive|sequential|retrieval|auto   all, by name, by look; auto: all up to 50
     pairs.window=5           sequential: each image with the next 5 (natural name order)
