@@ -144,3 +144,25 @@ def test_resume_keeps_finished_rows_and_reruns_a_changed_config(perf):
     assert run_key(a) == run_key(cfg)
     b.num_threads = 7
     assert run_key(b) != run_key(cfg)
+
+
+def test_refinement_iterations_and_their_linear_fit(perf):
+    from dfsfm.eval.perf import _finished_row, iteration_fit, refinement_iterations
+
+    base, result, _ = perf
+    for r in (r for r in result["rows"] if r["method"] == "dfsfm"):
+        (obs, seconds), = r["refinement_iterations"]  # refine.iterations=1
+        assert obs == r["refined_observations"] and 0 < seconds <= r["refinement_seconds"]
+    summary = {"refinement": [{"refined_observations": 5000, "seconds": 9.0,
+                               "seconds_by_part": {"features": 4.0, "principal_point": 1.0, "refiner": 2.0}}]}
+    assert refinement_iterations(summary) == [[5000, 4.0]]
+    fit = iteration_fit([(o, 0.0005 * o + 2.0) for o in (2000, 10000, 50000)] + [(10, 9.0)])
+    assert fit["refinement iteration ms per observation"] == pytest.approx(0.5)
+    assert fit["refinement iteration intercept s"] == pytest.approx(2.0) and fit["refinement iteration R2"] == 1.0
+    assert fit["refinement iterations fitted"] == 3 and iteration_fit([(5000, 1.0)]) == {}
+    # a row saved before the field existed gets it from the run's summary.json
+    run = next((base / "out" / "perf" / "runs").glob("*/dfsfm/r0"))
+    saved = json.loads((run / "perf_row.json").read_text())
+    want = saved["row"].pop("refinement_iterations")
+    (run / "perf_row.json").write_text(json.dumps(saved))
+    assert _finished_row(run, saved["key"])["refinement_iterations"] == want

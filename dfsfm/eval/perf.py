@@ -152,7 +152,13 @@ def _finished_row(run: Path, key: str) -> dict | None:
         saved = json.loads((run / ROW_FILE).read_text())
     except (OSError, ValueError):
         return None
-    return saved.get("row") if saved.get("key") == key else None
+    row = saved.get("row") if saved.get("key") == key else None
+    if row is not None and "refinement_iterations" not in row:  # a row of an earlier version
+        try:
+            row["refinement_iterations"] = refinement_iterations(json.loads((run / "summary.json").read_text()))
+        except (OSError, ValueError):
+            row["refinement_iterations"] = []
+    return row
 
 
 def _row(scene: dict, method: str, repeat: int, cfg: DictConfig, run: Path, progress: bool) -> dict:
@@ -179,6 +185,7 @@ def _row(scene: dict, method: str, repeat: int, cfg: DictConfig, run: Path, prog
         for key, v in (h.get("seconds_by_part") or {}).items():
             parts[key] = round(parts.get(key, 0.0) + v, 3)
     row["refinement_parts"] = parts
+    row["refinement_iterations"] = refinement_iterations(summary)
     row["refinement_peak_memory_mb"] = max((stages[f"refine_iter{h['iteration']}"]["peak_memory_mb"] for h in hist),
                                            default=None)
     row["ba_bytes_per_observation"] = max((h["ba_peak_bytes_per_observation"] for h in hist
@@ -261,7 +268,41 @@ def growth(rows: list[dict], methods: list[str]) -> dict:
     if len({o for o, _ in pts}) >= 2:
         x, y = np.log([o for o, _ in pts]), np.log([s for _, s in pts])
         fits["refinement ~ observations^b"] = round(float(np.polyfit(x, y, 1)[0]), 2)
+    fits.update(iteration_fit([it for r in series for it in r.get("refinement_iterations") or []]))
     return fits
+
+
+def iteration_fit(iterations: list) -> dict:
+    """Refinement iterations `[(observations, seconds), ...]` (the once-per-run parts left out,
+    `refinement_iterations`): the least-squares line seconds = a * observations + c, its R² and the
+    log-log exponent; {} with fewer than two distinct sizes. Iterations of under 1,000 observations
+    are left out (fixed costs)."""
+    pts = [(float(o), float(t)) for o, t in iterations if o >= 1000 and t > 0]
+    if len({o for o, _ in pts}) < 2:
+        return {}
+    x, y = np.array([o for o, _ in pts]), np.array([t for _, t in pts])
+    a, c = np.polyfit(x, y, 1)
+    resid = y - (a * x + c)
+    r2 = 1.0 - float((resid ** 2).sum() / max(((y - y.mean()) ** 2).sum(), 1e-12))
+    return {"refinement iteration ms per observation": round(float(a) * 1e3, 3),
+            "refinement iteration intercept s": round(float(c), 2), "refinement iteration R2": round(r2, 3),
+            "refinement iteration ~ observations^b": round(float(np.polyfit(np.log(x), np.log(y), 1)[0]), 2),
+            "refinement iterations fitted": len(pts)}
+
+
+ONCE_PER_RUN = ("features", "principal_point")  # refinement parts that do not grow with an iteration's observations
+
+
+def refinement_iterations(summary: dict) -> list:
+    """`(refined observations, seconds without the once-per-run parts)` of each refinement iteration
+    of a run's `summary.json`: DISK's features (computed once per image per run) and the
+    principal-point trial (once, in the last iteration)."""
+    out = []
+    for h in summary.get("refinement") or []:
+        parts = h.get("seconds_by_part") or {}
+        seconds = float(h.get("seconds", 0.0)) - sum(float(parts.get(k, 0.0)) for k in ONCE_PER_RUN)
+        out.append([int(h.get("refined_observations", 0)), round(seconds, 3)])
+    return out
 
 
 def _fmt(v, digits=1):
