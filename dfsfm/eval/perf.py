@@ -35,6 +35,7 @@ COARSE_STAGES = ("inputs", "pairs", "orientation", "matching", "filtering", "qua
 # sections of a method's config that are the evaluation's, not the run's (left out of the resume key)
 PERF_NEUTRAL_KEYS = ("dataset", "methods", "benchmark", "demo", "task", "tracks", "perf", "verbose")
 ROW_FILE = "perf_row.json"  # a finished run's row and config key, for perf.resume
+ONCE_PER_RUN = ("features", "principal_point")  # refinement parts that do not grow with an iteration's observations
 
 
 def machine() -> dict:
@@ -289,8 +290,6 @@ def iteration_fit(iterations: list) -> dict:
             "refinement iteration ~ observations^b": round(float(np.polyfit(np.log(x), np.log(y), 1)[0]), 2),
             "refinement iterations fitted": len(pts)}
 
-
-ONCE_PER_RUN = ("features", "principal_point")  # refinement parts that do not grow with an iteration's observations
 
 
 def refinement_iterations(summary: dict) -> list:
