@@ -79,9 +79,18 @@ mapping:
   min_num_matches: 15
   min_model_size: 3
   attempts: 3           # incremental: a model that leaves images out is rebuilt with the next seeds; the best is kept
+  min_attempts: 2       # incremental: this many attempts even when the first registers every image (the best: most
+                        # images, then most points), on collections of at most min_attempts_max_images. With the
+                        # focal length free an attempt can build a depth-reversed model that explains every verified
+                        # pair and triangulates fewer matches (docs/hard-scenes.md)
+  min_attempts_max_images: 100
   fallback: global      # incremental, still leaving images out: the global mapper's model is kept instead when it
                         # registers more images and explains >= checks.min_explained_pairs of its verified pairs
                         # (none: off)
+  fallback_matcher: aliked_lightglue  # where images are still left out (or no model is built), the coarse stage
+                        # again with this matcher (conf/matcher/); its model is kept when it registers more images and
+                        # explains >= checks.min_explained_pairs of its verified pairs. XFeat*'s matches of views
+                        # 40 deg apart are too imprecise to chain (docs/hard-scenes.md). null: off
   init_min_tri_angle: 4.0  # degrees; COLMAP's 16 finds no initial pair in small-baseline captures (5 views within 5 deg)
 
 checks:                 # the final model against its evidence (sfm/evidence.py): a failed check is a warning
@@ -104,6 +113,9 @@ refine:                 # iterative refinement: multi-view track refinement + bu
   max_sigma_ratio: 2.0  # a refined observation whose heatmap sigma exceeds this x the iteration's median (and
                         # max_error) leaves its track before bundle adjustment (uncertainty.h5 keeps it); 0: off.
                         # Development scenes' mean AUC@1/3/5 56.4/85.0/90.9 (off) -> 57.8/85.4/91.2 (docs/hard-scenes.md)
+  max_explained_drop: 0.1  # an iteration after which the model explains this share of its verified pairs fewer
+                          # (and one at least; checks.pair_*: the final check's test) is undone and refinement
+                          # stops: thin models (few points, wide baselines) can slide off their pairs. 1: off
   ba_max_iterations: 100
   ba_function_tolerance: 1.0e-6  # BA stops when an iteration lowers the cost by less than this fraction (0: COLMAP's, all ba_max_iterations)
   max_edge: 1024        # refiner features at most this many pixels on the longest side (0: full size)

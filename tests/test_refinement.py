@@ -550,3 +550,43 @@ def test_refinement_drops_what_the_refiner_cannot_place(scene, coarse, tmp_path)
     u_off = read_uncertainty(tmp_path / "all" / "uncertainty.h5")[0]
     high_off = u_off["sigma_px"] > h["uncertain"]["sigma_threshold_px"]
     assert u["in_final"][high].mean() < 0.8 * u_off["in_final"][high_off].mean()
+
+
+def test_an_undone_iteration_restores_the_model_before_it(coarse):
+    """`restore_model`, what an iteration that leaves the model explaining fewer verified pairs
+    goes back to: cameras, poses, keypoints and points as they were."""
+    import pycolmap
+
+    from dfsfm.sfm.refinement import restore_model
+
+    _, cdir = coarse
+    rec = colmap.read_reconstruction(cdir / "coarse")
+    before = pycolmap.Reconstruction(rec)
+    for cam in rec.cameras.values():
+        cam.params = np.asarray(cam.params) * 1.1
+    iid = sorted(rec.reg_image_ids())[1]
+    pose = rec.images[iid].cam_from_world()
+    rec.frames[rec.images[iid].frame_id].rig_from_world = pycolmap.Rigid3d(pose.rotation, pose.translation + 1.0)
+    rec.images[iid].points2D[0].xy = np.array([1.0, 2.0])
+    for pid in list(rec.point3D_ids())[:50]:
+        rec.delete_point3D(pid)
+    restore_model(rec, before)
+    assert rec.num_points3D() == before.num_points3D() and rec.compute_num_observations() == before.compute_num_observations()
+    for cid, cam in before.cameras.items():
+        assert np.allclose(rec.cameras[cid].params, cam.params)
+    for i in before.reg_image_ids():
+        a, b = rec.images[i], before.images[i]
+        assert np.allclose(a.cam_from_world().matrix(), b.cam_from_world().matrix())
+        assert np.allclose([p.xy for p in a.points2D], [p.xy for p in b.points2D])
+    rec.update_point_3d_errors()
+    assert np.mean([p.error for p in rec.points3D.values()]) == pytest.approx(
+        np.mean([p.error for p in before.points3D.values()]), rel=1e-6)
+
+
+def test_refinement_of_a_right_model_is_never_undone(scene, coarse, tmp_path):
+    """Every iteration is compared with the verified pairs (refine.max_explained_drop): a right
+    model explains them all before and after, and nothing is undone."""
+    summary = refine_existing(scene, coarse, tmp_path / "r", **{"refine.iterations": 2, "refine.refiner": "none"})
+    for h in summary["refinement"]:
+        e = h["explained_pairs"]
+        assert "undone" not in h and e["pairs"] > 10 and e["explained"] == e["before"] == e["pairs"], e

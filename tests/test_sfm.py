@@ -55,7 +55,8 @@ def test_registers_every_image_within_2_degrees(coarse_run, textured_scene):
     assert (out / "coarse.ply").is_file()
     on_disk = json.loads((out / "summary.json").read_text())
     assert on_disk["coarse"]["points"] > 100
-    assert on_disk["mapping_attempts"] == 1  # every image registered: no retry with another seed
+    # every image registered in the first: the second is mapping.min_attempts' (a depth-reversed model's guard)
+    assert on_disk["mapping_attempts"] == 2
     for stage in ("matching", "quantization", "mapping"):
         assert on_disk["stages"][stage]["seconds"] >= 0 and on_disk["stages"][stage]["peak_memory_mb"] > 0
     assert on_disk["ground_truth"]["max_rotation_error_deg"] < 2.0
@@ -307,3 +308,29 @@ def test_a_wrong_model_disagrees_with_the_verified_pairs(coarse_run, capsys):
     evidence, warnings = model_evidence(rec, out / "database.db", CheckSettings(), intrinsics_known=True)
     assert len(warnings) == 1 and "explains only" in warnings[0] and "checks.min_explained_pairs" in warnings[0]
     assert evidence["verified_pairs"]["least_explained"][0]["explained"] < 0.5
+
+
+def test_a_second_matcher_where_xfeat_leaves_views_out(tmp_path):
+    """Four textured views 40 degrees apart (the hard-scene benchmark's few_views): XFeat*'s matches
+    register two of them; the coarse stage again with mapping.fallback_matcher (ALIKED + LightGlue)
+    registers all four, right, and its database is the run's. A refinement iteration that leaves the
+    thin model explaining fewer verified pairs is undone (refine.max_explained_drop)."""
+    scene = generate(SyntheticConfig(out=str(tmp_path / "scene"), seed=0, num_views=4, width=640, height=480,
+                                     orbit_arc_deg=120.0, megadepth=False, ply=False), progress=False)
+    summary = run_sfm(sfm_config(images=str(scene), output=str(tmp_path / "o"), **{"refine.iterations": 1}),
+                      progress=False)
+    fallback = summary["matcher_fallback"]
+    assert fallback["matcher"] == "aliked_lightglue" and fallback["kept"], fallback
+    assert fallback["registered_before"] < 4 and fallback["replaced"]["matcher"] == "xfeat_star"
+    assert summary["matcher"] == "aliked_lightglue" and summary["coarse"]["registered_images"] == 4
+    assert "fallback_matching" in summary["stages"] and not (tmp_path / "o" / "matcher_fallback").exists()
+    gt = summary["ground_truth"]
+    assert gt["median_rotation_error_deg"] < 3.0, gt
+    with colmap.pycolmap.Database.open(str(tmp_path / "o" / "database.db")) as db:  # the kept matcher's
+        assert db.num_keypoints() == summary["matches"]["mean_keypoints_per_image"] * 4
+    entry = summary["refinement"][-1]
+    assert entry["explained_pairs"]["before"] >= entry["explained_pairs"]["explained"]
+    if "undone" in entry:  # the model is the coarse stage's
+        assert entry["kept"] == -1 and summary["ground_truth"] == summary["ground_truth_coarse"]
+        coarse, refined = (read_model(tmp_path / "o" / d) for d in ("coarse", "refined"))
+        assert len(refined.points3D) == len(coarse.points3D)

@@ -5,8 +5,11 @@ quantization cell (`pixel_threshold`)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 from .options import require
+
+MATCHER_CONFIGS = Path(__file__).resolve().parents[2] / "conf" / "matcher"  # the `matcher` group's options
 
 MAPPERS = ("incremental", "global", "known_poses")
 FALLBACKS = ("global", "none")
@@ -95,6 +98,9 @@ class MappingSettings:
     attempts: int
     fallback: str  # one of FALLBACKS
     init_min_tri_angle: float
+    fallback_matcher: str | None = None  # conf/matcher/<name>.yaml: the coarse stage again where images are left out
+    min_attempts: int = 1  # incremental: attempts made even when the first registers every image ...
+    min_attempts_max_images: int = 100  # ... on collections of at most this many images
 
     @classmethod
     def from_config(cls, mapping) -> "MappingSettings":
@@ -108,8 +114,18 @@ class MappingSettings:
         require(fallback, "mapping.fallback", lambda v: v in FALLBACKS, f"one of {', '.join(FALLBACKS)}",
                 number=False)
         require(m.init_min_tri_angle, "mapping.init_min_tri_angle", lambda v: v >= 0, "a number of degrees >= 0")
+        matcher = m.get("fallback_matcher")
+        if matcher is not None:
+            choices = sorted(p.stem for p in MATCHER_CONFIGS.glob("*.yaml"))
+            require(matcher, "mapping.fallback_matcher", lambda v: isinstance(v, str) and v in choices,
+                    f"null or one of {', '.join(choices)} (conf/matcher/)", number=False)
+        least = m.get("min_attempts", 1)
+        require(least, "mapping.min_attempts", lambda v: isinstance(v, int) and 1 <= v <= m.attempts,
+                f"an integer from 1 to mapping.attempts={m.attempts}")
+        cap = m.get("min_attempts_max_images", 100)
+        require(cap, "mapping.min_attempts_max_images", lambda v: isinstance(v, int) and v >= 0, "an integer >= 0")
         return cls(str(m.mapper), m.max_error, m.min_num_matches, m.min_model_size, m.attempts, str(fallback),
-                   m.init_min_tri_angle)
+                   m.init_min_tri_angle, None if matcher is None else str(matcher), int(least), int(cap))
 
     def max_error_px(self, r: float) -> float:
         """The mapper's reprojection threshold for keypoints of quantization cell `r`."""

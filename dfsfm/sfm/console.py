@@ -110,7 +110,8 @@ def print_summary(summary: dict) -> None:
     lines.append(_model_line("coarse", c))
     for h in summary.get("refinement", []):
         lines.append(_model_line(f"refined {h['iteration'] + 1}", h)
-                     + (f"  shift={h['median_keypoint_shift_px']:.2f} px" if "median_keypoint_shift_px" in h else ""))
+                     + (f"  shift={h['median_keypoint_shift_px']:.2f} px" if "median_keypoint_shift_px" in h else "")
+                     + ("  undone (fewer verified pairs explained)" if "undone" in h else ""))
     f = summary.get("refiner_features")
     if f and f.get("images"):
         once = "each computed once" if f["max_computed_per_image"] <= 1 else f"computed {f['computed']} times"

@@ -21,6 +21,10 @@ class SfMError(RuntimeError):
     """A run that cannot go on; the message says why and names the input or option."""
 
 
+class NoModelError(SfMError):
+    """The coarse stage built no model of the images (the message says why)."""
+
+
 def error_line(e: BaseException) -> str:
     """The last line of an exception's message (OpenCV's and COLMAP's carry a trace above it)."""
     text = str(e).strip()

@@ -47,11 +47,11 @@ from tqdm import tqdm
 
 from ..data.files import FolderLock, FolderLockedError, atomic_write_text, file_sha1
 from .cameras import CameraSettings, build_cameras, distortion_choice, distortion_mode, focal_warnings
-from .coarse_settings import MappingSettings, QuantizationSettings, VerificationSettings
+from .coarse_settings import MATCHER_CONFIGS, MappingSettings, QuantizationSettings, VerificationSettings
 from .engine import EngineSettings, make_engine
 from .filters import FilterSettings
 from .inputs import ImageSet, InputSettings, resolve_inputs
-from .options import SfMError, error_line
+from .options import NoModelError, SfMError, error_line
 from .stages import StageLog, fault_point, thread_count
 
 if TYPE_CHECKING:
@@ -403,6 +403,10 @@ def coarse_sfm(cfg: DictConfig, settings: RunSettings, images: ImageSet, out: Pa
                     return min(map(_model_rank, found.values()))
 
                 models, attempts = {}, 0
+                # a model of every image is built again as well on small collections: with the focal length
+                # free an initial pair can start a depth-reversed model that explains every verified pair's
+                # epipolar geometry; it triangulates fewer of the matches, and the rank prefers more points
+                least = mapping.min_attempts if len(images.names) <= mapping.min_attempts_max_images else 1
                 for attempts in range(1, mapping.attempts + 1):
                     opts = colmap.incremental_options(
                         mapping_px, mapping.min_num_matches,
@@ -419,7 +423,8 @@ def coarse_sfm(cfg: DictConfig, settings: RunSettings, images: ImageSet, out: Pa
                     found = _without_degenerate(found, rejected)
                     if found and (not models or rank(found) < rank(models)):
                         models = found
-                    if models and max(m.num_reg_images() for m in models.values()) == len(images.names):
+                    if (models and max(m.num_reg_images() for m in models.values()) == len(images.names)
+                            and attempts >= least):
                         break
                 summary["mapping_attempts"] = attempts
                 if mapping.fallback == "global" and (
@@ -447,7 +452,7 @@ def coarse_sfm(cfg: DictConfig, settings: RunSettings, images: ImageSet, out: Pa
         if rejected:
             why += f"; rejected as degenerate: {'; '.join(rejected[:3])}"
         _atomic_write_json(out / "summary.json", {**summary, "stages": stages.stages, "error": why})
-        raise SfMError(f"no model could be built from {len(images.names)} images: {why} "
+        raise NoModelError(f"no model could be built from {len(images.names)} images: {why} "
                        f"(mapping.min_num_matches={mapping.min_num_matches}, "
                        f"verification.ransac_max_error={ransac_px:g} px, "
                        f"verification.min_inlier_ratio={verification.min_inlier_ratio})")
@@ -559,7 +564,17 @@ def _run_sfm(cfg: DictConfig, run_settings: RunSettings, out: Path, known_poses:
         _, turns = orientation_stage(run_settings.orientation, names, images, covisible_pairs(ranked[0]), stages,
                                      summary, progress)
     else:
-        ranked, db_path, turns = coarse_sfm(cfg, run_settings, images, out, stages, summary, progress, engine)
+        ranked, failure = None, None
+        try:
+            ranked, db_path, turns = coarse_sfm(cfg, run_settings, images, out, stages, summary, progress, engine)
+        except NoModelError as e:
+            failure = e
+        if _wants_matcher_fallback(cfg, run_settings.mapping, ranked, len(images.names)):
+            found = _matcher_fallback(cfg, run_settings, images, out, stages, summary, progress, engine, ranked)
+            if found is not None:
+                (ranked, db_path, turns), failure = found, None
+        if failure is not None:
+            raise failure
         summary["mode"] = "known_poses" if known_poses else "full"
     coarse = ranked[0]
     colmap.replace_model(coarse, out / "coarse")
@@ -596,7 +611,9 @@ def _run_sfm(cfg: DictConfig, run_settings: RunSettings, out: Path, known_poses:
                                      seed=int(cfg.seed), num_threads=int(cfg.num_threads), progress=progress,
                                      turns=turns, feature_memo=memo,
                                      principal_point=camera.principal_point,
-                                     uncertainty=uncertainty, remote=remote)
+                                     uncertainty=uncertainty, remote=remote, checks=run_settings.checks)
+            if "undone" in history[-1]:  # the last iteration broke the model's agreement with its pairs
+                summary["refinement_undone"] = history[-1]["undone"]
             if history[-1].get("stopped"):  # a later iteration emptied the model: keep the last that did not
                 rec = colmap.read_reconstruction(out / f"refined_iter{history[-1]['iteration']}")
                 summary["refinement_stopped"] = history[-1]["stopped"]
@@ -635,7 +652,7 @@ def _run_sfm(cfg: DictConfig, run_settings: RunSettings, out: Path, known_poses:
     with stages.stage("checks"):  # the final model against its evidence, its cameras as its last stage had them
         from .evidence import model_evidence
 
-        last = summary["refinement"][-1] if settings.iterations else {}
+        last = kept_iteration(summary["refinement"]) if settings.iterations else {}
         free_k = distortion.get("refinement" if settings.iterations else "mapping", {}).get("refined", True)
         summary["evidence"], found = model_evidence(
             final, db_path, run_settings.checks, camera.known_intrinsics,
@@ -645,11 +662,21 @@ def _run_sfm(cfg: DictConfig, run_settings: RunSettings, out: Path, known_poses:
     for w in summary["warnings"]:
         log.warning("%s", w)
     # the final model's comparison was made already: the last iteration's, or the coarse one
-    gt = summary["refinement"][-1].get("ground_truth") if settings.iterations else summary.get("ground_truth_coarse")
+    kept = kept_iteration(summary["refinement"]) if settings.iterations else {}
+    gt = kept.get("ground_truth") if kept else summary.get("ground_truth_coarse")
     if gt is not None:
         summary["ground_truth"] = gt
     _finish(cfg, out, summary, images, net, settings, memo)
     return summary
+
+
+def kept_iteration(history: list[dict]) -> dict:
+    """The refinement entry whose model is the result: the last, or where the last was undone
+    (`run_refinement`'s `kept`), the one before it; {} when that is the input model."""
+    if not history or "undone" not in history[-1]:
+        return history[-1] if history else {}
+    kept = history[-1]["kept"]
+    return next((h for h in history if h["iteration"] == kept), {})
 
 
 def _finish(cfg: DictConfig, out: Path, summary: dict, images: ImageSet, net=None, settings=None,
@@ -792,6 +819,76 @@ def _global_fallback(cfg: DictConfig, settings: RunSettings, db_path: Path, imag
                  "none" if record["explained_share"] is None else f"{100 * record['explained_share']:.0f} %",
                  checks.min_explained_pairs)
     return models
+
+
+def _wants_matcher_fallback(cfg: DictConfig, mapping: MappingSettings, ranked, n_images: int) -> bool:
+    """`mapping.fallback_matcher` applies: the coarse stage built no model or its best leaves images
+    out, with a semi-dense or learned matcher other than the fallback, and a mapper that estimates
+    poses."""
+    name = mapping.fallback_matcher
+    if name is None or mapping.mapper == "known_poses" or cfg.matcher.get("name") in ("sift", name):
+        return False
+    if cfg.matcher.get("name") == OmegaConf.load(MATCHER_CONFIGS / f"{name}.yaml").get("name"):
+        return False
+    return not ranked or ranked[0].num_reg_images() < n_images
+
+
+def _matcher_fallback(cfg: DictConfig, settings: RunSettings, images: ImageSet, out: Path, stages: StageLog,
+                      summary: dict, progress: bool, engine, ranked):
+    """The coarse stage left images out (or built nothing) with the run's matcher: run it again with
+    `mapping.fallback_matcher` (XFeat*'s matches of views far apart are too imprecise to chain, a
+    detector's keypoints with LightGlue hold there) and keep its models when the best registers more
+    images and its epipolar geometry explains at least `checks.min_explained_pairs` of its verified
+    pairs. Returns `coarse_sfm`'s result for the kept models, their database moved to
+    `<out>/database.db`, or None; records the comparison in `summary["matcher_fallback"]` (and, when
+    kept, the replaced matcher's figures under its `replaced`). Its stages are `fallback_<stage>`."""
+    from .evidence import verified_pair_agreement
+
+    name, checks = settings.mapping.fallback_matcher, settings.checks
+    before = ranked[0].num_reg_images() if ranked else 0
+    log.info("mapping: %s with %s registered %d of %d images; the coarse stage again with "
+             "mapping.fallback_matcher=%s", "the best model" if ranked else "no model", cfg.matcher.get("name"),
+             before, len(images.names), name)
+    alt = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
+    alt.matcher = OmegaConf.load(MATCHER_CONFIGS / f"{name}.yaml")
+    alt.match_cache = str(cache_folder(cfg, out))  # the run's cache, keyed by matcher
+    sub = out / "matcher_fallback"
+    shutil.rmtree(sub, ignore_errors=True)
+    sub.mkdir(parents=True)
+    record = {"matcher": name, "registered_before": before, "registered": 0, "explained_share": None,
+              "kept": False}
+    sub_summary, sub_stages, found = {}, StageLog(), None
+    try:
+        try:
+            found = coarse_sfm(alt, settings, images, sub, sub_stages, sub_summary, progress, engine)
+        except NoModelError as e:
+            record["error"] = str(e)
+        if found is not None:
+            best, db = found[0][0], found[1]
+            share = verified_pair_agreement(best, db, checks.pair_max_error_px,
+                                            checks.pair_min_explained)["explained_share"]
+            record.update(registered=best.num_reg_images(), explained_share=share,
+                          kept=best.num_reg_images() > before and share is not None
+                          and share >= checks.min_explained_pairs)
+        stages.stages.update({f"fallback_{k}": v for k, v in sub_stages.stages.items()})
+        if record["kept"]:
+            record["replaced"] = {k: summary[k] for k in ("matcher", "pairs", "matches", "verified_pairs",
+                                                          "mapping_attempts", "mapping_fallback") if k in summary}
+            summary.pop("error", None)
+            summary.update({k: v for k, v in sub_summary.items() if k != "stages"})
+            os.replace(sub / "database.db", out / "database.db")
+            found = (found[0], out / "database.db", found[2])
+    finally:
+        shutil.rmtree(sub, ignore_errors=True)
+    summary["matcher_fallback"] = record
+    if record["kept"]:
+        log.info("mapping: %s's model registers %d images and explains %.0f %% of its verified pairs: kept", name,
+                 record["registered"], 100 * record["explained_share"])
+        return found
+    log.info("mapping: %s's model (%d images, %s of its verified pairs explained) is not kept", name,
+             record["registered"], "none" if record["explained_share"] is None
+             else f"{100 * record['explained_share']:.0f} %")
+    return None
 
 
 def _model_rank(rec):

@@ -621,6 +621,7 @@ class RefineSettings:
     ncc_radius: int = 7  # ... searched over each query's +-radius px
     transformer: bool = True  # false: correlate the backbone features directly (ablation)
     search: int | None = None  # the reference-location search width w (None: the checkpoint's)
+    max_explained_drop: float = 0.1  # an iteration explaining this share fewer verified pairs is undone (1: off)
 
     @classmethod
     def from_config(cls, r) -> "RefineSettings":
@@ -644,6 +645,8 @@ class RefineSettings:
                 "0 (off) or a ratio >= 1 to the median uncertainty")
         require(r.get("feature_store", True), "refine.feature_store", lambda v: isinstance(v, bool),
                 "true or false", number=False)
+        require(r.get("max_explained_drop", 0.1), "refine.max_explained_drop",
+                lambda v: isinstance(v, (int, float)) and 0 < v <= 1, "a share in (0, 1] (1: off)")
         return cls(int(r.iterations), refiner_kind(r.refiner), int(r.max_views), str(r.reference), int(r.ba_ta_rounds),
                    bool(r.topology), float(r.max_error), float(r.min_tri_angle), int(r.ba_max_iterations),
                    resolve_device(str(r.device)), int(r.max_edge), int(r.chunk_observations), int(r.batch_tracks),
@@ -651,7 +654,8 @@ class RefineSettings:
                    float(r.get("max_sigma_ratio", 2.0)), bool(r.get("feature_store", True)),
                    None if r.get("ckpt") is None else str(r.ckpt),
                    int((r.get("ncc") or {}).get("template", 15)), int((r.get("ncc") or {}).get("radius", 7)),
-                   bool(r.get("transformer", True)), None if r.get("search") is None else int(r.search))
+                   bool(r.get("transformer", True)), None if r.get("search") is None else int(r.search),
+                   float(r.get("max_explained_drop", 0.1)))
 
 
 def load_configured_refiner(settings: RefineSettings):
@@ -687,7 +691,8 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
                    num_threads: int = -1, progress: bool = True, turns: dict[str, int] | None = None,
                    refine_distortion: bool = True, feature_memo: "FeatureMemo | None" = None,
                    principal_point: "PrincipalPointSettings | None" = None,
-                   uncertainty: list | None = None, remote: RemoteRefiner | None = None) -> list[dict]:
+                   uncertainty: list | None = None, remote: RemoteRefiner | None = None,
+                   checks=None) -> list[dict]:
     """Refine reconstruction `rec` in place; writes `out_dir/refined_iter<k>/` after each iteration
     and returns per-iteration statistics. `db_path` (or None) gives TA its correspondence graph;
     `turns` the quarter turns that make images upright (see `refine_observations`);
@@ -700,7 +705,14 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
     the refiner's chunks on an engine's workers; bundle and topology adjustment stay here.
     An iteration after the first that leaves no 3D point ends the
     loop: the last entry's `stopped` says so, `rec` then holds no 3D point and `refined_iter<k>/` of that
-    entry is the result; the first iteration leaving none raises `RefinementError`."""
+    entry is the result; the first iteration leaving none raises `RefinementError`.
+
+    With `checks` (`dfsfm.sfm.evidence.CheckSettings`) and a database, each iteration's model is
+    compared with the verified pairs (`verified_pair_agreement`, the final check's test): an
+    iteration after which the model explains at least `settings.max_explained_drop` of those pairs
+    fewer than before it (and one pair at least) is undone. Its entry, the last, has `undone` (why)
+    and `kept` (the iteration whose model is the result, -1: the input model, as `rec` now holds);
+    `refined_iter<k>/` of the undone iteration stays for inspection."""
     from . import colmap
 
     names = {int(i): rec.images[i].name for i in rec.images}
@@ -737,6 +749,18 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
         if observations:
             ba_memory[0] = max(ba_memory[0], memory.added / observations)
 
+    guard = None  # the verified pairs the model explains before the iteration (see `checks`)
+    if checks is not None and db_path is not None and settings.max_explained_drop < 1:
+        import pycolmap
+
+        from .evidence import verified_pair_agreement
+
+        def agreement():
+            with timed("explained_pairs"):
+                return verified_pair_agreement(rec, db_path, checks.pair_max_error_px, checks.pair_min_explained)
+
+        guard = agreement()
+        before_iteration = pycolmap.Reconstruction(rec)  # what an undone first iteration goes back to
     for it in range(settings.iterations):
         with stages.stage(f"refine_iter{it}"):
             stat: dict = {"iteration": it}
@@ -813,6 +837,21 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
                 history[-1]["stopped"] = f"{why}; the model of iteration {it - 1} is kept"
                 log.warning("%s", history[-1]["stopped"])
                 break
+            undone = None
+            if guard is not None:
+                now = agreement()
+                lost = guard["explained_pairs"] - now["explained_pairs"]
+                stat["explained_pairs"] = {"pairs": now["pairs"], "explained": now["explained_pairs"],
+                                           "before": guard["explained_pairs"]}
+                if lost >= 1 and lost >= settings.max_explained_drop * max(guard["pairs"], 1):
+                    undone = (f"refinement iteration {it} left the model explaining {now['explained_pairs']} of its "
+                              f"{now['pairs']} verified pairs, {lost} fewer than before it "
+                              f"(refine.max_explained_drop={settings.max_explained_drop:g}): undone, the model of "
+                              + (f"iteration {it - 1}" if it else "the coarse stage") + " is kept")
+                    previous = (out_dir / f"refined_iter{it - 1}") if it else None
+                else:
+                    guard = now
+                    previous = None
             stat.update({"ta_added_observations": int(added), "filtered_observations": int(removed),
                          **colmap.reconstruction_stats(rec),
                          "seconds_by_part": {k: round(v, 3) for k, v in split.items()},
@@ -820,12 +859,35 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
             split.clear()
             ba_memory[0] = 0.0
             colmap.replace_model(rec, out_dir / f"refined_iter{it}")
+            if undone is not None:
+                restore_model(rec, before_iteration if previous is None else colmap.read_reconstruction(previous))
         stat.update(stages.stages[f"refine_iter{it}"])
         stat["seconds_per_1000_tracks"] = (stat["seconds"] / max(stat.get("tracks", rec.num_points3D()), 1) * 1000)
         history.append(stat)
         log.info("refinement %d: %d points, %d observations, reprojection error %.3f px (%.1f s)", it,
                  stat["points"], stat["observations"], stat["mean_reprojection_error"], stat["seconds"])
+        if undone is not None:
+            stat.update(undone=undone, kept=it - 1)
+            log.warning("%s", undone)
+            break
     return history
+
+
+def restore_model(rec, source) -> None:
+    """Make reconstruction `rec` (pycolmap, in place) hold `source`'s cameras, poses and points;
+    both hold the same images (refinement registers and deregisters none)."""
+    for pid in list(rec.point3D_ids()):
+        rec.delete_point3D(pid)
+    for cid, cam in source.cameras.items():
+        rec.cameras[cid].params = cam.params
+    for iid in source.reg_image_ids():
+        image, src = rec.images[iid], source.images[iid]
+        rec.frames[image.frame_id].rig_from_world = source.frames[src.frame_id].rig_from_world
+        points = image.points2D
+        for idx, p in enumerate(src.points2D):
+            points[idx].xy = p.xy
+    for p in source.points3D.values():
+        rec.add_point3D(p.xyz, p.track, p.color)
 
 
 def uncertain_mask(variance: np.ndarray, reference: np.ndarray, ratio: float, floor_px: float) -> tuple[np.ndarray, float]:
