@@ -334,3 +334,20 @@ def test_a_second_matcher_where_xfeat_leaves_views_out(tmp_path):
         assert entry["kept"] == -1 and summary["ground_truth"] == summary["ground_truth_coarse"]
         coarse, refined = (read_model(tmp_path / "o" / d) for d in ("coarse", "refined"))
         assert len(refined.points3D) == len(coarse.points3D)
+
+
+def test_no_model_with_either_matcher_says_what_both_did(tmp_path):
+    """Unrelated images: neither XFeat* nor the fallback matcher builds a model; the error and
+    summary.json say what each did."""
+    folder = tmp_path / "noise"
+    folder.mkdir()
+    rng = np.random.default_rng(1)
+    for k in range(3):
+        cv2.imwrite(str(folder / f"{k}.png"), (rng.random((240, 320, 3)) * 255).astype(np.uint8))
+    with pytest.raises(SfMError, match="no model could be built from 3 images.*mapping.fallback_matcher="
+                                       "aliked_lightglue built no model either"):
+        run_sfm(sfm_config(images=str(folder), output=str(tmp_path / "o")), progress=False)
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert "error" in summary and summary["matcher_fallback"]["matcher"] == "aliked_lightglue"
+    assert not summary["matcher_fallback"]["kept"] and "no model" in summary["matcher_fallback"]["error"]
+    assert not (tmp_path / "o" / "matcher_fallback").exists()

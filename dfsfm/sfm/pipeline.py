@@ -574,6 +574,15 @@ def _run_sfm(cfg: DictConfig, run_settings: RunSettings, out: Path, known_poses:
             if found is not None:
                 (ranked, db_path, turns), failure = found, None
         if failure is not None:
+            tried = summary.get("matcher_fallback")
+            if tried is not None:  # the first matcher's failure on disk gets what the second did
+                on_disk = out / "summary.json"
+                record = json.loads(on_disk.read_text()) if on_disk.is_file() else {"error": str(failure)}
+                _atomic_write_json(on_disk, {**record, "matcher_fallback": tried})
+                what = ("built no model either" if "error" in tried else
+                        f"registered {tried['registered']} images, its model not kept")
+                raise NoModelError(f"{failure}; the coarse stage again with mapping.fallback_matcher="
+                                   f"{tried['matcher']} {what}") from failure
             raise failure
         summary["mode"] = "known_poses" if known_poses else "full"
     coarse = ranked[0]

@@ -31,6 +31,7 @@ template: |-
     camera.mode=auto|single|per_image   one camera, one per image size, or one per image
     camera.known_intrinsics=true        the scene folder's intrins/ (PINHOLE, kept fixed)
     mapping.mapper=incremental|global|known_poses   COLMAP, GLOMAP, or the scene folder's poses/
+    mapping.fallback_matcher=null   no second matcher (ALIKED) where views are left out
   Refinement
     refine.iterations=2      refinement iterations; 0 stops at the coarse model
     refine.refiner=learned|ncc|none   the refiner, classical patch alignment, or adjustment only
