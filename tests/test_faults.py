@@ -279,15 +279,17 @@ def test_a_failing_pair_is_left_out_not_the_run(scene, reference, tmp_path, monk
 
     monkeypatch.setattr(XFeatStarMatcher, "match_batch", match_batch)
     monkeypatch.setattr(pycolmap, "estimate_two_view_geometry", estimate)
+    # the pairs' faults alone: no second matcher for the image left out (mapping.fallback_matcher)
+    options = {"refine.iterations": 0, "mapping.fallback_matcher": "null"}
     with caplog.at_level(logging.INFO, logger="dfsfm"):
-        summary = run_sfm(config(scene, tmp_path / "o", **{"refine.iterations": 0}), progress=False)
+        summary = run_sfm(config(scene, tmp_path / "o", **options), progress=False)
     assert caplog.text.count("failed, the pair is left out: RuntimeError: matcher fault") == 4
     assert len(summary["verification_failed"]) == 1 and "two-view fault" in summary["verification_failed"][0][2]
     assert "004.png" in summary["unregistered"] and summary["coarse"]["registered_images"] >= 3
     monkeypatch.undo()  # the failed pairs were not cached: a rerun matches them
     caplog.clear()
     with caplog.at_level(logging.INFO, logger="dfsfm"):
-        summary = run_sfm(config(scene, tmp_path / "o", **{"refine.iterations": 0}), progress=False)
+        summary = run_sfm(config(scene, tmp_path / "o", **options), progress=False)
     assert "6 of 10 pairs already matched" in caplog.text and summary["unregistered"] == []
 
 

@@ -850,8 +850,8 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
                               + (f"iteration {it - 1}" if it else "the coarse stage") + " is kept")
                     previous = (out_dir / f"refined_iter{it - 1}") if it else None
                 else:
-                    guard = now
-                    previous = None
+                    guard, previous = now, None
+                    before_iteration = None  # only an undone first iteration goes back to it
             stat.update({"ta_added_observations": int(added), "filtered_observations": int(removed),
                          **colmap.reconstruction_stats(rec),
                          "seconds_by_part": {k: round(v, 3) for k, v in split.items()},

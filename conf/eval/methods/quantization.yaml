@@ -6,4 +6,4 @@ dfsfm: []
 r4: [quantization.r=4]
 r2: [quantization.r=2]
 r0: [quantization.r=0]
-r0_unrefined: [quantization.r=0, refine.iterations=0]
+r0_unrefined: [quantization.r=0, refine.iterations=0, mapping.fallback_matcher=null]  # XFeat*'s matches only
