@@ -175,7 +175,7 @@ def test_the_hard_scene_benchmark_composes_into_valid_scenes():
         validate(sc)
     assert {s.seed for k, s in scenes.items() if k.startswith("texture_poor_ring")} == {0, 1, 2}
     low = [s for k, s in scenes.items() if k.startswith("low_texture_ring")]
-    assert {s.seed for s in low} == {0, 1, 2} and all(s.grain > 0 and s.texture == "texture_poor" for s in low)
+    assert {s.seed for s in low} == set(range(10)) and all(s.grain > 0 and s.texture == "texture_poor" for s in low)
     assert scenes["shiny"].specular > 0 and scenes["long_lens"].fov_deg < 6
     assert scenes["few_views"].num_views == 4 and scenes["decentred"].principal_dx != 0
     assert replace(scenes["textured"], out="y") == replace(SyntheticConfig(out="y", **OmegaConf.to_container(
@@ -204,7 +204,9 @@ def test_cli_errors_exit_nonzero(tmp_path):
 def test_multirun_two_values(tiny, tmp_path):
     base, _, _ = tiny
     scene = base / "scenes" / "textured"
-    res = run_cli("-m", "quantization.r=8,4", "refine.iterations=0", "dataset=scene_folder",
+    # XFeat* alone (no second matcher where r = 4 leaves a view out): the sweep's own matches
+    res = run_cli("-m", "quantization.r=8,4", "refine.iterations=0", "mapping.fallback_matcher=null",
+                  "dataset=scene_folder",
                   f"dataset.root={scene}", f"benchmark.runs_dir={tmp_path}/runs", f"output={tmp_path}/out",
                   "benchmark.plots=false")
     assert res.returncode == 0, res.stderr[-3000:]

@@ -325,3 +325,7 @@ def test_ensemble_holds_every_members_matches_and_composes_from_the_group_config
 
     worker = chunk_matcher(OmegaConf.to_container(cfg.matcher, resolve=True), {}, {}, {}, "cpu")
     assert [str(m.device) for m in worker.matcher.members] == ["cpu", "cpu"] and worker.batch_size == 4
+    spec = OmegaConf.to_container(cfg.matcher, resolve=True)
+    spec["members"] = [{**m, "device": "cuda"} for m in spec["members"].values()]  # members given as a list
+    worker = chunk_matcher(spec, {}, {}, {}, "cpu")
+    assert [str(m.device) for m in worker.matcher.members] == ["cpu", "cpu"]

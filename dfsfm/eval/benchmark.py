@@ -160,6 +160,13 @@ def _finite_or_none(x):
     return None if not np.isfinite(x) else float(x)
 
 
+def _fallback_matcher(summary: dict | None) -> str | None:
+    """The matcher whose model the run kept when it was the coarse stage's second one
+    (`mapping.fallback_matcher`), else None."""
+    record = (summary or {}).get("matcher_fallback") or {}
+    return record.get("matcher") if record.get("kept") else None
+
+
 def unit_metrics(unit: EvalUnit, result: RunResult, auc_thresholds, gt_cache: dict) -> dict:
     """Pose AUC, registration rate, triangulation accuracy / completeness and stage times of a run."""
     from ..data.colmap_model import read_model
@@ -184,6 +191,7 @@ def unit_metrics(unit: EvalUnit, result: RunResult, auc_thresholds, gt_cache: di
         "points": len(model.points3D) if model is not None else 0,
         "focal_error_pct": focal_error_pct(model, unit.intrinsics) if model is not None else None,
         "warnings": list((result.summary or {}).get("warnings", [])),  # the run's own flags (sfm/evidence.py)
+        "fallback_matcher": _fallback_matcher(result.summary),
     }
     # the metric per refinement iteration (0: the coarse model)
     iters = []

@@ -174,6 +174,7 @@ def per_unit_table(results: dict) -> list[list[str]]:
                      + [f"{r['auc'][t]:.1f}" for t in aucs]
                      + [_pct(r.get("focal_error_pct")), str(r["points"]), f"{r['seconds_total']:.1f}",
                         r["status"] + (f", {len(r['warnings'])} warning(s)" if r.get("warnings") else "")
+                        + (f", by {r['fallback_matcher']}" if r.get("fallback_matcher") else "")
                         + (" (cached)" if r["cached"] else "")])
     return table
 

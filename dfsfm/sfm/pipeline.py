@@ -172,8 +172,11 @@ def chunk_matcher(matcher_spec: dict, paths: dict[str, str], turns: dict[str, in
     (on `device` when given) over the images at `paths`."""
     spec = dict(matcher_spec)
     if device is not None:
-        if "members" in spec:  # an ensemble: each member's device
-            spec["members"] = {k: {**m, "device": device} for k, m in spec["members"].items()}
+        members = spec.get("members")
+        if isinstance(members, dict):  # an ensemble: each member's device (members by name or in a list)
+            spec["members"] = {k: {**m, "device": device} for k, m in members.items()}
+        elif isinstance(members, (list, tuple)):
+            spec["members"] = [{**m, "device": device} for m in members]
         else:
             spec["device"] = device
     images = ImageSet(Path("."), list(paths), sizes, {n: Path(p) for n, p in paths.items()})

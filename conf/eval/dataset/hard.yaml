@@ -12,6 +12,13 @@ scenes:
                              texture: texture_poor, grain: 0.08, background: sky}
   low_texture_ring_s1: {<<: *low, seed: 1}
   low_texture_ring_s2: {<<: *low, seed: 2}
+  low_texture_ring_s3: {<<: *low, seed: 3}
+  low_texture_ring_s4: {<<: *low, seed: 4}
+  low_texture_ring_s5: {<<: *low, seed: 5}
+  low_texture_ring_s6: {<<: *low, seed: 6}
+  low_texture_ring_s7: {<<: *low, seed: 7}
+  low_texture_ring_s8: {<<: *low, seed: 8}
+  low_texture_ring_s9: {<<: *low, seed: 9}
   # texture-less: the same without the grain, only edges and shading to match (no method registers a third of
   # the views; 10 views, 36 deg apart: no method built a model of seed 0)
   texture_poor_ring_s0: &ring {seed: 0, num_views: 16, width: 640, height: 480, orbit_arc_deg: 360.0,
