@@ -664,7 +664,7 @@ def _run_sfm(cfg: DictConfig, run_settings: RunSettings, out: Path, known_poses:
     with stages.stage("checks"):  # the final model against its evidence, its cameras as its last stage had them
         from .evidence import model_evidence
 
-        last = kept_iteration(summary["refinement"]) if settings.iterations else {}
+        last = kept_iteration(summary["refinement"]) if settings.iterations else {}  # {}: the coarse model
         free_k = distortion.get("refinement" if settings.iterations else "mapping", {}).get("refined", True)
         summary["evidence"], found = model_evidence(
             final, db_path, run_settings.checks, camera.known_intrinsics,
@@ -674,8 +674,7 @@ def _run_sfm(cfg: DictConfig, run_settings: RunSettings, out: Path, known_poses:
     for w in summary["warnings"]:
         log.warning("%s", w)
     # the final model's comparison was made already: the last iteration's, or the coarse one
-    kept = kept_iteration(summary["refinement"]) if settings.iterations else {}
-    gt = kept.get("ground_truth") if kept else summary.get("ground_truth_coarse")
+    gt = last.get("ground_truth") if last else summary.get("ground_truth_coarse")
     if gt is not None:
         summary["ground_truth"] = gt
     _finish(cfg, out, summary, images, net, settings, memo)
@@ -805,8 +804,6 @@ def _global_fallback(cfg: DictConfig, settings: RunSettings, db_path: Path, imag
     geometry explains at least `checks.min_explained_pairs` of the verified pairs of its images (a
     model built on a symmetric object's wrong pairs explains few). Records the comparison in
     `summary["mapping_fallback"]`."""
-    from .evidence import verified_pair_agreement
-
     checks = settings.checks
     found = _global_models(cfg, settings.mapping, db_path, images, models_dir / "global", refine_distortion, rejected,
                            " (fallback)")
@@ -814,11 +811,8 @@ def _global_fallback(cfg: DictConfig, settings: RunSettings, db_path: Path, imag
     record = {"incremental_registered": before, "global_registered": 0, "explained_share": None, "kept": False}
     if found:
         best = min(found.values(), key=_model_rank)
-        agreement = verified_pair_agreement(best, db_path, checks.pair_max_error_px, checks.pair_min_explained)
-        share = agreement["explained_share"]
-        record.update(global_registered=best.num_reg_images(), explained_share=share,
-                      kept=best.num_reg_images() > before and share is not None
-                      and share >= checks.min_explained_pairs)
+        share, kept = _replaces(best, db_path, checks, before)
+        record.update(global_registered=best.num_reg_images(), explained_share=share, kept=kept)
     summary["mapping_fallback"] = record
     if record["kept"]:
         log.info("mapping: the incremental mapper registered %d of %d images; the global mapper's model registers "
@@ -831,6 +825,19 @@ def _global_fallback(cfg: DictConfig, settings: RunSettings, db_path: Path, imag
                  "none" if record["explained_share"] is None else f"{100 * record['explained_share']:.0f} %",
                  checks.min_explained_pairs)
     return models
+
+
+def _replaces(model, db_path: Path, checks, registered_before: int) -> tuple[float | None, bool]:
+    """A fallback's best `model` against the models it would replace, which registered
+    `registered_before` images: the share of the verified pairs of its images that its epipolar
+    geometry explains (`verified_pair_agreement`, None without such pairs), and whether it is kept:
+    it registers more images and explains at least `checks.min_explained_pairs`."""
+    from .evidence import verified_pair_agreement
+
+    share = verified_pair_agreement(model, db_path, checks.pair_max_error_px,
+                                    checks.pair_min_explained)["explained_share"]
+    return share, model.num_reg_images() > registered_before and share is not None and \
+        share >= checks.min_explained_pairs
 
 
 def _wants_matcher_fallback(cfg: DictConfig, mapping: MappingSettings, ranked, n_images: int) -> bool:
@@ -854,8 +861,6 @@ def _matcher_fallback(cfg: DictConfig, settings: RunSettings, images: ImageSet, 
     pairs. Returns `coarse_sfm`'s result for the kept models, their database moved to
     `<out>/database.db`, or None; records the comparison in `summary["matcher_fallback"]` (and, when
     kept, the replaced matcher's figures under its `replaced`). Its stages are `fallback_<stage>`."""
-    from .evidence import verified_pair_agreement
-
     name, checks = settings.mapping.fallback_matcher, settings.checks
     before = ranked[0].num_reg_images() if ranked else 0
     log.info("mapping: %s with %s registered %d of %d images; the coarse stage again with "
@@ -876,12 +881,9 @@ def _matcher_fallback(cfg: DictConfig, settings: RunSettings, images: ImageSet, 
         except NoModelError as e:
             record["error"] = str(e)
         if found is not None:
-            best, db = found[0][0], found[1]
-            share = verified_pair_agreement(best, db, checks.pair_max_error_px,
-                                            checks.pair_min_explained)["explained_share"]
-            record.update(registered=best.num_reg_images(), explained_share=share,
-                          kept=best.num_reg_images() > before and share is not None
-                          and share >= checks.min_explained_pairs)
+            best = found[0][0]
+            share, kept = _replaces(best, found[1], checks, before)
+            record.update(registered=best.num_reg_images(), explained_share=share, kept=kept)
         stages.stages.update({f"fallback_{k}": v for k, v in sub_stages.stages.items()})
         if record["kept"]:
             record["replaced"] = {k: summary[k] for k in ("matcher", "pairs", "matches", "verified_pairs",
