@@ -41,6 +41,8 @@ perf:                    # task=perf (dfsfm/eval/perf.py): dfsfm and COLMAP SIFT
     views: [10, 20, 40, 80]
     pairs: [exhaustive, sequential]
     options: {seed: 0, width: 640, height: 480, orbit_arc_deg: 360.0, texture: textured}
+  rendered: {}           # further rendered scenes, name -> generator options (dfsfm.data.synthetic), exhaustive pairs,
+                         # e.g. {highres25: {num_views: 25, width: 3072, height: 2048}} (experiment=perf_highres)
   scenes: []             # scene folders too, e.g. [../shared/data/lund_door, ../shared/data/mobilebrick]
   repeats: 1             # runs per scene and method; the table gives medians
   resume: false          # true: keep the rows of runs finished before with the same config (a long series split over several calls)

@@ -65,6 +65,19 @@ def test_each_image_is_computed_once_whatever_the_memory(problem, tmp_path):
     assert rerun.report()["computed"] == 0 and rerun.report()["read_from_store"] == 6
 
 
+def test_a_computed_map_is_used_through_its_file(problem, tmp_path):
+    """With a store a computed map is not held on the heap: what the memo and a chunk hold is the
+    file, memory-mapped (resident only where patches are read); without one it is in memory."""
+    net, images, names, *_ = problem
+    memo = FeatureMemo(1 << 30, store=tmp_path)
+    fmap, s = memo.features(net, images.__getitem__, "0.png", 40, "cpu")
+    (path,) = next(tmp_path.iterdir()).glob("*.npy")
+    assert fmap.file == str(path) and memo.get("0.png")[0] is fmap and s == pytest.approx(0.5)
+    assert memo.report()["computed"] == 1 and memo.report()["read_from_store"] == 0
+    plain, _ = FeatureMemo(1 << 30).features(net, images.__getitem__, "0.png", 40, "cpu")
+    assert plain.file is None and torch.equal(plain.rows, fmap.rows)
+
+
 def test_stored_maps_are_exact_and_keyed_by_image_and_refiner(problem, tmp_path):
     net, images, *_ = problem
     for dtype in (torch.float16, torch.bfloat16):

@@ -166,3 +166,26 @@ def test_refinement_iterations_and_their_linear_fit(perf):
     want = saved["row"].pop("refinement_iterations")
     (run / "perf_row.json").write_text(json.dumps(saved))
     assert _finished_row(run, saved["key"])["refinement_iterations"] == want
+
+
+def test_rendered_scenes_join_the_harness_with_their_own_options(tmp_path):
+    from dfsfm.eval.benchmark import EvalError
+    from dfsfm.eval.perf import perf_scenes
+    from dfsfm.data.images import list_images
+    from PIL import Image
+
+    over = ["task=perf", f"perf.cache_dir={tmp_path}", "perf.synthetic.views=[]",
+            "+perf.rendered.big={seed: 0, num_views: 3, width: 200, height: 150, supersample: 1}"]
+    (scene,) = perf_scenes(eval_config(over), progress=False)
+    assert scene["name"] == "big" and scene["views"] == 3 and scene["pairs"] == "exhaustive"
+    images = list_images(Path(scene["folder"]) / "images")
+    assert len(images) == 3 and Image.open(images[0]).size == (200, 150)
+    # the experiment's collection is the 25-view 6 MP one
+    cfg = eval_config(["experiment=perf_highres"])
+    assert cfg.task == "perf" and list(cfg.perf.synthetic.views) == []
+    big = cfg.perf.rendered.highres25
+    assert (big.num_views, big.width, big.height) == (25, 3072, 2048)
+    with pytest.raises(EvalError, match="perf.rendered.bad: give the generator's options"):
+        perf_scenes(eval_config(over[:3] + ["+perf.rendered.bad={width: 200}"]), progress=False)
+    with pytest.raises(EvalError, match="perf.rendered.worse: .*num_views"):
+        perf_scenes(eval_config(over[:3] + ["+perf.rendered.worse={num_views: 1}"]), progress=False)

@@ -57,8 +57,8 @@ def machine() -> dict:
 
 
 def perf_scenes(cfg: DictConfig, progress: bool = True) -> list[dict]:
-    """The scenes of `perf`: the synthetic series (generated once into `perf.cache_dir`) and the
-    scene folders, each `{name, folder, views, pairs}` for every pairs mode that applies."""
+    """The scenes of `perf`: the synthetic series and the further renders of `perf.rendered` (each
+    generated once into `perf.cache_dir`) and the scene folders, each `{name, folder, views, pairs}` for every pairs mode that applies."""
     from ..data.images import list_images
     from ..data.synthetic import SyntheticConfig, SyntheticError, generate
 
@@ -75,6 +75,17 @@ def perf_scenes(cfg: DictConfig, progress: bool = True) -> list[dict]:
             raise EvalError(f"perf.synthetic: {e}") from e
         for mode in syn.get("pairs") or ["exhaustive"]:
             out.append({"name": name, "folder": str(root), "views": int(n), "pairs": str(mode)})
+    for name, options in (p.get("rendered") or {}).items():  # further renders, each its own generator options
+        opts = OmegaConf.to_container(options, resolve=True) if options is not None else {}
+        if not isinstance(opts, dict) or "num_views" not in opts:
+            raise EvalError(f"perf.rendered.{name}: give the generator's options, num_views among them "
+                            f"(e.g. {{num_views: 25, width: 3072, height: 2048}}), not {options}")
+        try:
+            root = generate(SyntheticConfig(out=str(Path(str(p.cache_dir)) / str(name)), megadepth=False, ply=False,
+                                            overwrite=True, **opts), progress=progress)
+        except (SyntheticError, TypeError) as e:
+            raise EvalError(f"perf.rendered.{name}: {e}") from e
+        out.append({"name": str(name), "folder": str(root), "views": int(opts["num_views"]), "pairs": "exhaustive"})
     for folder in p.get("scenes") or []:
         root = Path(str(folder)).expanduser()
         images = root / "images" if (root / "images").is_dir() else root
@@ -82,7 +93,7 @@ def perf_scenes(cfg: DictConfig, progress: bool = True) -> list[dict]:
             raise EvalError(f"perf.scenes: {root} is not a folder of images or a scene folder")
         out.append({"name": root.name, "folder": str(root), "views": len(list_images(images)), "pairs": "exhaustive"})
     if not out:
-        raise EvalError("perf: no scenes (perf.synthetic.views and perf.scenes are both empty)")
+        raise EvalError("perf: no scenes (perf.synthetic.views, perf.rendered and perf.scenes are all empty)")
     return out
 
 

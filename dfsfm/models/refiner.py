@@ -300,18 +300,20 @@ class FeatureMap:
         f = features[0] if features.dim() == 4 else features
         C, H, W = f.shape
         self.height, self.width, self.channels = int(H), int(W), int(C)
+        self.file = None  # the file the rows are memory-mapped from (`from_rows`), None in memory
         self.rows = f.new_empty(H * W + 1, C, dtype=dtype)
         self.rows[-1] = 0
         self.rows[:-1].view(H, W, C).copy_(f.permute(1, 2, 0))
 
     @classmethod
-    def from_rows(cls, rows: torch.Tensor, height: int, width: int) -> "FeatureMap":
+    def from_rows(cls, rows: torch.Tensor, height: int, width: int, file=None) -> "FeatureMap":
         """A map over existing `rows (height * width + 1, C)` (the last row zeros), not copied: e.g.
-        a memory-mapped file of `dfsfm.sfm.feature_store`."""
+        a memory-mapped `file` of `dfsfm.sfm.feature_store`."""
         if rows.dim() != 2 or rows.shape[0] != height * width + 1:
             raise ValueError(f"rows of shape {tuple(rows.shape)} are not a {height} x {width} map")
         fmap = cls.__new__(cls)
         fmap.height, fmap.width, fmap.channels, fmap.rows = int(height), int(width), int(rows.shape[1]), rows
+        fmap.file = None if file is None else str(file)
         return fmap
 
     @property

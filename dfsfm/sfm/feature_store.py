@@ -79,10 +79,11 @@ class FeatureStore:
             t = torch.from_numpy(rows)
             if dtype == torch.bfloat16:
                 t = t.view(torch.bfloat16)
-            if torch.device(device).type != "cpu":
+            mapped = torch.device(device).type == "cpu"
+            if not mapped:
                 t = t.to(device)
             self.read += 1
-            return FeatureMap.from_rows(t, height, width)
+            return FeatureMap.from_rows(t, height, width, path if mapped else None)
         return None
 
     def save(self, digest: str, fmap: FeatureMap) -> None:

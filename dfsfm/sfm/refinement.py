@@ -177,7 +177,8 @@ class FeatureMemo:
     With `store` (a folder, `refine.feature_store`) every map computed is also written there
     (`dfsfm.sfm.feature_store`) and a map pushed out of memory, or computed by an earlier run on the
     same images, is read back from it memory-mapped: each image's features are computed once,
-    whatever `max_bytes`. `computed` / `from_store` count per image name.
+    whatever `max_bytes`. A map computed with a store is used through its file too, so maps in use
+    are resident only where their patches were read. `computed` / `from_store` count per image name.
     `precision` (`feature_precision`; `auto` resolved per device): `mixed` computes DISK's last
     layer in bfloat16 (features about 2x faster on a CPU with AMX, within ~0.35 % of float32),
     `bfloat16` the whole U-Net under autocast (faster again, measurably less accurate)."""
@@ -217,9 +218,9 @@ class FeatureMemo:
         return fmap
 
     def put(self, name: str, feats: torch.Tensor, s: float) -> FeatureMap:
-        """Store `feats (1, C, H, W)` as a float16 `FeatureMap` (bfloat16 ones as they are: exact,
+        """Keep `feats (1, C, H, W)` as a float16 `FeatureMap` (bfloat16 ones as they are: exact,
         and no conversion pass) when it fits, and return it."""
-        return self.keep(name, FeatureMap(feats, torch.bfloat16 if feats.dtype == torch.bfloat16 else torch.float16), s)
+        return self.keep(name, _as_map(feats), s)
 
     def _store(self, net, max_edge: int, precision: str, device):
         if self.store_root is None:
@@ -259,10 +260,20 @@ class FeatureMemo:
         x, s = _to_tensor(load_image(name) if image is None else image, max_edge, device)
         with feature_precision(net, precision, x.device.type):
             computed = net.token_features(x)
-        fmap = self.put(name, computed, s)  # any float dtype: FeatureMap converts once
         self.computed[name] += 1
-        if store is not None:
-            store.save(self._digests[name][0], fmap)
+        if store is None:
+            fmap = self.put(name, computed, s)  # any float dtype: FeatureMap converts once
+        else:
+            fmap = _as_map(computed)
+            del computed
+            digest = self._digests[name][0]
+            store.save(digest, fmap)
+            # from here on the map is its file, memory-mapped: resident where the patches read it, and
+            # the page cache's to drop, not this process's heap. A chunk holds the maps of all its
+            # images at once (a track's views may span most of a large collection), so computed maps
+            # held in memory would add up beyond feature_memory_mb (10 GB at 200 views)
+            mapped = store.load(digest, fmap.height, fmap.width, device)
+            fmap = self.keep(name, fmap if mapped is None else mapped, s)
         if timings is not None:
             timings["features"] = timings.get("features", 0.0) + time.perf_counter() - t0
         return fmap, s
@@ -289,6 +300,11 @@ class FeatureMemo:
                 "pushed_out_of_memory": int(self.dropped),
                 "store": folders or None,
                 "store_mb": round(sum(folder_bytes(f) for f in folders) / 2 ** 20, 1) if folders else 0.0}
+
+
+def _as_map(feats: torch.Tensor) -> FeatureMap:
+    """`feats (1, C, H, W)` as a float16 `FeatureMap` (bfloat16 ones as they are)."""
+    return FeatureMap(feats, torch.bfloat16 if feats.dtype == torch.bfloat16 else torch.float16)
 
 
 def feature_size(h: int, w: int, max_edge: int) -> tuple[tuple[int, int], float]:

@@ -31,6 +31,7 @@ template: |-
   Other benchmarks
     tracks.ckpt=PATH         task=tracks: the refiner checkpoint (default: the shipped one)
     perf.scenes=[DIR]        task=perf: scene folders timed besides the synthetic series
+    experiment=perf_highres  task=perf on 25 rendered 6 MP views (3072x2048) beside COLMAP SIFT
   SfM options
     Every sfm.py option (matcher=sift, quantization.r=4, refine.iterations=0, ...: see
     sfm.py --help) applies to all methods; a method's own overrides win for the keys they set.
