@@ -131,3 +131,29 @@ def test_tracks_are_scheduled_by_reference_image(problem):
         assert len(set(rows[:, 0])) == 1  # one reference per track
     ref_img = image_id[ordered.obs[:, 0]]
     assert (np.diff(ref_img) >= 0).all()  # grouped by the reference's image
+
+
+def test_chunks_hold_the_images_the_feature_memory_holds(problem, tmp_path):
+    """With a store a chunk takes the images whose maps fit the feature memory (whole tracks always),
+    and refining in such chunks gives the same result."""
+    from dfsfm.sfm.refinement import _chunks
+
+    net, images, names, image_id, loc, seg = problem
+    seg = by_reference_image(seg, image_id)
+    spans = list(_chunks(seg, 10 ** 6, image_id, 3))
+    assert len(spans) > 1 and spans[0][0] == 0 and spans[-1][1] == len(seg.obs)
+    for s0, s1 in spans:
+        assert s1 == len(seg.obs) or seg.track[s1] != seg.track[s1 - 1]  # never inside a track
+        first = [s for s in range(s0, s1) if s == s0 or seg.track[s] != seg.track[s - 1]]
+        held = set(image_id[seg.obs[s0:s1][seg.valid[s0:s1]]].tolist())
+        assert len(held) <= 3 or len(first) == 1, (s0, s1, held)
+    assert list(_chunks(seg, 10 ** 6)) == [(0, len(seg.obs))]  # observations alone: one chunk
+    plain, var = refine_observations(net, images.__getitem__, names, image_id, loc, seg, progress=False,
+                                     feature_memo=FeatureMemo(1 << 30))
+    one = FeatureMemo(1 << 30).features(net, images.__getitem__, "0.png", 1024, "cpu")[0].nbytes
+    memo = FeatureMemo(2 * one, store=tmp_path)  # two maps: chunks of the segments' 3 images
+    out, v = refine_observations(net, images.__getitem__, names, image_id, loc, seg, progress=False,
+                                 feature_memo=memo)
+    np.testing.assert_allclose(out, plain, atol=1e-5)
+    np.testing.assert_allclose(v, var, rtol=1e-5, atol=1e-8)
+    assert memo.report()["computed"] == 6 and memo.report()["max_computed_per_image"] == 1

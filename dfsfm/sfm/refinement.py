@@ -111,18 +111,24 @@ def build_segments(starts: np.ndarray, refs: np.ndarray, max_views: int) -> Segm
     return Segments(obs, np.asarray(owner, np.int64), len(starts) - 1)
 
 
-def _chunks(segments: Segments, budget: int):
-    """Segment index ranges holding at most ~`budget` observation slots, never splitting a track."""
+def _chunks(segments: Segments, budget: int, image_id: np.ndarray | None = None, max_images: int | None = None):
+    """Segment index ranges holding at most ~`budget` observation slots, never splitting a track;
+    with `max_images` (and the observations' `image_id`) also the views of at most that many images
+    (a track with more is a chunk of its own), so that a chunk's feature maps fit in memory."""
     sizes = segments.valid.sum(1)
-    start, used = 0, 0
-    for s in range(len(sizes)):
-        new_track = s == 0 or segments.track[s] != segments.track[s - 1]
-        if new_track and used and used + sizes[s] > budget:
-            yield start, s
-            start, used = s, 0
-        used += sizes[s]
-    if start < len(sizes):
-        yield start, len(sizes)
+    n = len(sizes)
+    firsts = np.r_[0, np.flatnonzero(np.diff(segments.track)) + 1] if n else np.zeros(0, int)
+    start, used, images = 0, 0, set()
+    for a, b in zip(firsts, np.r_[firsts[1:], n]):
+        size = int(sizes[a:b].sum())
+        mine = set(image_id[segments.obs[a:b][segments.valid[a:b]]].tolist()) if max_images is not None else set()
+        if used and (used + size > budget or (max_images is not None and len(images | mine) > max_images)):
+            yield start, int(a)
+            start, used, images = int(a), 0, set()
+        used += size
+        images |= mine
+    if start < n:
+        yield start, n
 
 
 PRECISIONS = ("auto", "float32", "mixed", "bfloat16")  # of the refiner's image features (refine.precision)
@@ -385,7 +391,17 @@ def refine_observations(net, load_image, image_names: dict[int, str], image_id: 
     variance = np.zeros(len(locations))
     net = net.to(device)
     segments = by_reference_image(segments, np.asarray(image_id))
-    spans = list(_chunks(segments, chunk_observations))
+    max_images = None
+    if feature_memo.store_root is not None and remote is None and len(segments.obs):
+        # a chunk holds the maps of all its images: with the store they are cheap to read again, so a
+        # chunk takes the images the feature memory holds (a first map gives their size), and memory,
+        # not the collection, bounds what is resident (without the store every chunk would compute its
+        # images again: chunks then take the observations alone)
+        first = image_names[int(image_id[segments.obs[0, 0]])]
+        fmap, _ = feature_memo.features(net, load_image, first, max_edge, device, timings)
+        max_images = max(segments.obs.shape[1], feature_memo.max_bytes // max(fmap.nbytes, 1))
+        del fmap
+    spans = list(_chunks(segments, chunk_observations, np.asarray(image_id), max_images))
     total = int(segments.valid.sum())
     bar = tqdm(total=total, desc="refining tracks", unit="obs", disable=not progress)
     if remote is not None:  # the chunks on the engine's workers
