@@ -120,7 +120,8 @@ refine:                 # iterative refinement: multi-view track refinement + bu
   ba_function_tolerance: 1.0e-6  # BA stops when an iteration lowers the cost by less than this fraction (0: COLMAP's, all ba_max_iterations)
   max_edge: 1024        # refiner features at most this many pixels on the longest side (0: full size)
   chunk_observations: 16384  # observations refined per chunk (the feature maps of their images are held at once)
-  feature_memory_mb: 4096   # the refiner's feature maps kept in memory (float16) for later chunks and iterations
+  feature_memory_mb: 4096   # the refiner's feature maps kept in memory (float16) for later chunks and iterations;
+                            # with the store also the images a chunk takes (what fits here): it bounds what is resident
   feature_store: true       # every map also on disk under the match cache (<match cache>/refiner_features/, ~190 MB
                             # per image at max_edge 1024), read back memory-mapped: each image's features computed
                             # once per run whatever feature_memory_mb, and reused by reruns and eval.py's methods
