@@ -157,3 +157,20 @@ def test_chunks_hold_the_images_the_feature_memory_holds(problem, tmp_path):
     np.testing.assert_allclose(out, plain, atol=1e-5)
     np.testing.assert_allclose(v, var, rtol=1e-5, atol=1e-8)
     assert memo.report()["computed"] == 6 and memo.report()["max_computed_per_image"] == 1
+
+
+def test_a_chunk_asks_for_the_kept_maps_first(problem, tmp_path):
+    """A chunk's images the memo holds are taken first, so a map read after them pushes out one the
+    chunk does not need: no map is read twice for one chunk."""
+    from dfsfm.sfm.refinement import chunk_features
+
+    net, images, names, *_ = problem
+    one = FeatureMemo(1 << 30).features(net, images.__getitem__, "0.png", 1024, "cpu")[0].nbytes
+    memo = FeatureMemo(2 * one, store=tmp_path)
+    for n in ("0.png", "1.png", "2.png"):  # the memo keeps 1 and 2 (0 pushed out)
+        memo.features(net, images.__getitem__, n, 1024, "cpu")
+    assert list(memo.items) == ["1.png", "2.png"]
+    image_id = np.array([1, 2])  # image ids 1 and 2 are 0.png and 1.png
+    maps, _ = chunk_features(net, images.__getitem__, names, image_id, np.array([[0, 1]]), memo, 1024, "cpu")
+    assert set(maps) == {1, 2} and list(memo.items) == ["1.png", "0.png"]  # 2.png, unneeded, went
+    assert memo.from_store["0.png"] == 1 and memo.from_store["1.png"] == 0

@@ -426,9 +426,13 @@ def chunk_features(net, load_image, image_names: dict[int, str], image_id: np.nd
     images of a chunk's segments `seg (S, V)` (observation indices, -1 padding), from `feature_memo`."""
     valid = seg >= 0
     maps, scales = {}, {}
-    for iid in np.unique(image_id[seg[valid]]):
-        maps[int(iid)], scales[int(iid)] = feature_memo.features(net, load_image, image_names[int(iid)], max_edge,
-                                                                 device, timings)
+    ids = [int(i) for i in np.unique(image_id[seg[valid]])]
+    # the maps the memo holds first: a map read or computed after them then pushes out only maps
+    # this chunk does not need (in image order, a chunk of as many images as the memory holds would
+    # push out the ones it asks for next, and read nearly every map again)
+    ids.sort(key=lambda i: feature_memo.get(image_names[i]) is None)
+    for iid in ids:
+        maps[iid], scales[iid] = feature_memo.features(net, load_image, image_names[iid], max_edge, device, timings)
     return maps, scales
 
 
