@@ -58,9 +58,17 @@ def machine() -> dict:
 
 def perf_scenes(cfg: DictConfig, progress: bool = True) -> list[dict]:
     """The scenes of `perf`: the synthetic series and the further renders of `perf.rendered` (each
-    generated once into `perf.cache_dir`) and the scene folders, each `{name, folder, views, pairs}` for every pairs mode that applies."""
+    generated once into `perf.cache_dir`) and the scene folders, each `{name, folder, views, pairs}`
+    for every pairs mode that applies."""
     from ..data.images import list_images
     from ..data.synthetic import SyntheticConfig, SyntheticError, generate
+
+    def render(name: str, option: str, **options) -> Path:
+        try:
+            return generate(SyntheticConfig(out=str(Path(str(p.cache_dir)) / name), megadepth=False, ply=False,
+                                            overwrite=True, **options), progress=progress)
+        except (SyntheticError, TypeError) as e:
+            raise EvalError(f"{option}: {e}") from e
 
     p = cfg.perf
     out = []
@@ -68,11 +76,7 @@ def perf_scenes(cfg: DictConfig, progress: bool = True) -> list[dict]:
     opts = OmegaConf.to_container(syn.get("options") or {}, resolve=True)
     for n in syn.get("views") or []:
         name = f"synthetic{int(n)}"
-        try:
-            root = generate(SyntheticConfig(out=str(Path(str(p.cache_dir)) / name), num_views=int(n), megadepth=False,
-                                            ply=False, overwrite=True, **opts), progress=progress)
-        except (SyntheticError, TypeError) as e:
-            raise EvalError(f"perf.synthetic: {e}") from e
+        root = render(name, "perf.synthetic", num_views=int(n), **opts)
         for mode in syn.get("pairs") or ["exhaustive"]:
             out.append({"name": name, "folder": str(root), "views": int(n), "pairs": str(mode)})
     for name, options in (p.get("rendered") or {}).items():  # further renders, each its own generator options
@@ -80,11 +84,7 @@ def perf_scenes(cfg: DictConfig, progress: bool = True) -> list[dict]:
         if not isinstance(opts, dict) or "num_views" not in opts:
             raise EvalError(f"perf.rendered.{name}: give the generator's options, num_views among them "
                             f"(e.g. {{num_views: 25, width: 3072, height: 2048}}), not {options}")
-        try:
-            root = generate(SyntheticConfig(out=str(Path(str(p.cache_dir)) / str(name)), megadepth=False, ply=False,
-                                            overwrite=True, **opts), progress=progress)
-        except (SyntheticError, TypeError) as e:
-            raise EvalError(f"perf.rendered.{name}: {e}") from e
+        root = render(str(name), f"perf.rendered.{name}", **opts)
         out.append({"name": str(name), "folder": str(root), "views": int(opts["num_views"]), "pairs": "exhaustive"})
     for folder in p.get("scenes") or []:
         root = Path(str(folder)).expanduser()

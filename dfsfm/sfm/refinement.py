@@ -183,8 +183,8 @@ class FeatureMemo:
     With `store` (a folder, `refine.feature_store`) every map computed is also written there
     (`dfsfm.sfm.feature_store`) and a map pushed out of memory, or computed by an earlier run on the
     same images, is read back from it memory-mapped: each image's features are computed once,
-    whatever `max_bytes`. A map computed with a store is used through its file too, so maps in use
-    are resident only where their patches were read. `computed` / `from_store` count per image name.
+    whatever `max_bytes`. On a CPU a map computed with a store is used through its file too: its
+    pages are the page cache's, not the heap's. `computed` / `from_store` count per image name.
     `precision` (`feature_precision`; `auto` resolved per device): `mixed` computes DISK's last
     layer in bfloat16 (features about 2x faster on a CPU with AMX, within ~0.35 % of float32),
     `bfloat16` the whole U-Net under autocast (faster again, measurably less accurate)."""
@@ -274,11 +274,12 @@ class FeatureMemo:
             del computed
             digest = self._digests[name][0]
             store.save(digest, fmap)
-            # from here on the map is its file, memory-mapped: resident where the patches read it, and
-            # the page cache's to drop, not this process's heap. A chunk holds the maps of all its
-            # images at once (a track's views may span most of a large collection), so computed maps
-            # held in memory would add up beyond feature_memory_mb (10 GB at 200 views)
-            mapped = store.load(digest, fmap.height, fmap.width, device)
+            # on a CPU the map is its file from here on, memory-mapped: its pages are the page cache's,
+            # let go with the map, not this process's heap. A chunk holds the maps of all its images at
+            # once (a track's views may span most of a large collection), so computed maps held on the
+            # heap would add up beyond feature_memory_mb (10 GB at 200 views). On other devices a map
+            # read back is copied there anyway: the computed one stays
+            mapped = store.load(digest, fmap.height, fmap.width, device) if torch.device(device).type == "cpu" else None
             fmap = self.keep(name, fmap if mapped is None else mapped, s)
         if timings is not None:
             timings["features"] = timings.get("features", 0.0) + time.perf_counter() - t0
@@ -430,7 +431,7 @@ def chunk_features(net, load_image, image_names: dict[int, str], image_id: np.nd
     # the maps the memo holds first: a map read or computed after them then pushes out only maps
     # this chunk does not need (in image order, a chunk of as many images as the memory holds would
     # push out the ones it asks for next, and read nearly every map again)
-    ids.sort(key=lambda i: feature_memo.get(image_names[i]) is None)
+    ids.sort(key=lambda i: image_names[i] not in feature_memo.items)
     for iid in ids:
         maps[iid], scales[iid] = feature_memo.features(net, load_image, image_names[iid], max_edge, device, timings)
     return maps, scales
