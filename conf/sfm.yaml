@@ -97,6 +97,8 @@ checks:                 # the final model against its evidence (sfm/evidence.py)
   min_explained_pairs: 0.7  # the verified pairs of registered images the model explains, at least this share ...
   pair_min_explained: 0.5   # ... a pair is explained when this share of its inlier matches ...
   pair_max_error_px: 8.0    # ... lie within this Sampson distance of the model's epipolar geometry
+  min_explained_inliers: 0.95  # and the explained pairs hold at least this share of all their inlier matches: a wrong
+                               # model can explain most pairs yet leave out strong ones (docs/hard-scenes.md)
   min_observations_per_image: 100  # fewer observations per registered image is too little evidence
   focal_max_rel_sigma: 0.05 # a focal length whose standard deviation (final bundle adjustment) exceeds this fraction
                             # is not determined by the tracks (a long lens, little depth): poses may be wrong too

@@ -310,6 +310,40 @@ def test_a_wrong_model_disagrees_with_the_verified_pairs(coarse_run, capsys):
     assert evidence["verified_pairs"]["least_explained"][0]["explained"] < 0.5
 
 
+def test_a_model_wrong_in_one_camera_leaves_strong_pairs_unexplained(coarse_run):
+    """One camera of the coarse model pitched by 10 degrees: the model still explains most of its
+    verified pairs (at least checks.min_explained_pairs), but not the inlier matches of that
+    camera's pairs, and checks.min_explained_inliers flags it; the right model is not flagged."""
+    import pycolmap
+
+    from dfsfm.sfm.evidence import CheckSettings, model_evidence, verified_pair_agreement
+    from dfsfm.sfm.pipeline import _replaces
+
+    summary, out = coarse_run
+    assert summary["evidence"]["verified_pairs"]["explained_inlier_share"] >= 0.99
+    turn = pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([np.sin(np.radians(5)), 0.0, 0.0, np.cos(np.radians(5))])),
+                            np.zeros(3))
+    settings = CheckSettings()
+    flagged = []
+    for iid in sorted(colmap.read_reconstruction(out / "coarse").reg_image_ids()):
+        rec = colmap.read_reconstruction(out / "coarse")
+        frame = rec.frames[rec.images[iid].frame_id]
+        frame.rig_from_world = turn * frame.rig_from_world
+        found = verified_pair_agreement(rec, out / "database.db")
+        assert found["explained_inlier_share"] < 1
+        if found["explained_share"] >= settings.min_explained_pairs > 0 and \
+                found["explained_inlier_share"] < settings.min_explained_inliers:
+            flagged.append(rec)
+    assert flagged, "no single wrong camera leaves most pairs explained but not their inliers"
+    _, warnings = model_evidence(flagged[0], out / "database.db", settings, intrinsics_known=True)
+    assert len(warnings) == 1 and "checks.min_explained_inliers=0.95" in warnings[0]
+    assert "checks.min_explained_pairs" not in warnings[0] and "of their inlier matches" in warnings[0]
+    # a fallback's model (mapping.fallback, mapping.fallback_matcher) is kept by its pairs: the
+    # final check flags it; the shares go into the fallback's record
+    shares, kept = _replaces(flagged[0], out / "database.db", settings, registered_before=0)
+    assert kept and shares["explained_inlier_share"] < settings.min_explained_inliers
+
+
 def test_a_second_matcher_where_xfeat_leaves_views_out(tmp_path):
     """Four textured views 40 degrees apart (the hard-scene benchmark's few_views): XFeat*'s matches
     register two of them; the coarse stage again with mapping.fallback_matcher (ALIKED + LightGlue)

@@ -152,6 +152,7 @@ def test_the_global_mapper_is_kept_when_it_registers_more_and_agrees_with_the_pa
     cfg = sfm_config()
     kept = _global_fallback(cfg, validate_config(cfg), db, images, tmp_path / "models", {}, [], True, summary)
     assert summary["mapping_fallback"]["kept"] and summary["mapping_fallback"]["explained_share"] > 0.9
+    assert summary["mapping_fallback"]["explained_inlier_share"] > 0.9
     rec = max(kept.values(), key=lambda m: m.num_reg_images())
     assert rec.num_reg_images() == len(truth)
     est = {rec.images[i].name: colmap.pose_from_colmap(rec.images[i].cam_from_world()) for i in rec.reg_image_ids()}

@@ -80,11 +80,13 @@ def _principal_point(choice: dict) -> str:
 
 
 def _checks(ev: dict, warnings: int) -> str:
-    """`verified pairs explained 16/16  focal sigma 0.20 %  ok` (`dfsfm.sfm.evidence`)."""
+    """`verified pairs explained 16/16 (100 % of inliers)  focal sigma 0.20 %  ok` (`dfsfm.sfm.evidence`)."""
     parts = []
     vp = ev.get("verified_pairs")
     if vp and vp["pairs"]:
-        parts.append(f"verified pairs explained {vp['explained_pairs']}/{vp['pairs']}")
+        weighted = vp.get("explained_inlier_share")
+        parts.append(f"verified pairs explained {vp['explained_pairs']}/{vp['pairs']}"
+                     + ("" if weighted is None else f" ({100 * weighted:.0f} % of inliers)"))
     sig = [f["rel_sigma"] for f in ev.get("focal", {}).values() if f["rel_sigma"] is not None]
     if sig:
         parts.append(f"focal sigma {100 * max(sig):.2f} %")

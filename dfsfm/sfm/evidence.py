@@ -5,7 +5,10 @@ reported as a success (`summary.json` `evidence` and `warnings`, the console, th
   matches fit one two-view geometry; a right model's poses and cameras explain most of them (the
   Sampson distance of each match to the model's epipolar geometry within a few pixels). Wrong
   pairs that passed verification (a symmetric object's far side) and a model built on them
-  disagree with the rest.
+  disagree with the rest. Weighted by inliers: a wrong model can still explain most pairs when the
+  pairs it leaves out are few but strong (the low-textured ring seed 5: 77 % of its pairs, holding
+  87 % of their inlier matches, with half the ring turned 90 deg), while a right one leaves out
+  only weak, wrong pairs (98-100 %).
 - **Observations per image.** A right model of the development scenes has 439 (temple_sparse) to
   6,074 (lund_door) observations per registered image, the embedded textured scene 512; the
   embedded texture-poor scene's model, whose focal is 17 % off, 44.
@@ -34,6 +37,7 @@ class CheckSettings:
     pair_min_explained: float = 0.5
     min_explained_pairs: float = 0.7
     min_observations_per_image: int = 100
+    min_explained_inliers: float = 0.95
 
     @classmethod
     def from_config(cls, c) -> "CheckSettings":
@@ -45,13 +49,14 @@ class CheckSettings:
         require(get("focal_max_rel_sigma", 0.05), "checks.focal_max_rel_sigma", lambda v: v > 0,
                 "a fraction of the focal length > 0")
         require(get("pair_max_error_px", 8.0), "checks.pair_max_error_px", lambda v: v > 0, "a number of pixels > 0")
-        for key, default in (("pair_min_explained", 0.5), ("min_explained_pairs", 0.7)):
+        for key, default in (("pair_min_explained", 0.5), ("min_explained_pairs", 0.7),
+                             ("min_explained_inliers", 0.95)):
             require(get(key, default), f"checks.{key}", lambda v: 0 <= v <= 1, "a fraction in [0, 1]")
         require(get("min_observations_per_image", 100), "checks.min_observations_per_image",
                 lambda v: isinstance(v, int) and v >= 0, "an integer >= 0")
         return cls(float(get("focal_max_rel_sigma", 0.05)), float(get("pair_max_error_px", 8.0)),
                    float(get("pair_min_explained", 0.5)), float(get("min_explained_pairs", 0.7)),
-                   int(get("min_observations_per_image", 100)))
+                   int(get("min_observations_per_image", 100)), float(get("min_explained_inliers", 0.95)))
 
 
 def sampson_px(E: np.ndarray, x1: np.ndarray, x2: np.ndarray, focal: float) -> np.ndarray:
@@ -71,15 +76,18 @@ def verified_pair_agreement(rec, db_path: str | Path, max_error_px: float = 8.0,
     """For every verified pair of the database whose two images the model registered: the share
     of its inlier matches within `max_error_px` (Sampson) of the model's epipolar geometry. A pair
     is explained when that share is at least `min_explained`. Returns the counts, the explained
-    share of pairs (None without such pairs) and the worst pairs by name."""
+    share of pairs and the share of all those pairs' inlier matches that lie in explained pairs
+    (None without such pairs), and the worst pairs by name."""
     from .colmap import verified_pair_geometry
 
     rows = [(a, b, len(x0), float(np.mean(sampson_px(E, x0, x1, focal) <= max_error_px)))
             for a, b, E, x0, x1, focal in verified_pair_geometry(rec, db_path)]
     explained = [r for r in rows if r[3] >= min_explained]
     worst = sorted(rows, key=lambda r: r[3])[:5]
+    inliers = sum(r[2] for r in rows)
     return {"pairs": len(rows), "explained_pairs": len(explained),
             "explained_share": round(len(explained) / len(rows), 4) if rows else None,
+            "explained_inlier_share": round(sum(r[2] for r in explained) / inliers, 4) if inliers else None,
             "max_error_px": max_error_px, "min_explained": min_explained,
             "least_explained": [{"pair": [a, b], "inliers": n, "explained": round(f, 3)} for a, b, n, f in worst]}
 
@@ -122,13 +130,18 @@ def model_evidence(rec, db_path, settings: CheckSettings, intrinsics_known: bool
     if db_path is not None and Path(str(db_path)).is_file():
         pairs = verified_pair_agreement(rec, db_path, settings.pair_max_error_px, settings.pair_min_explained)
         evidence["verified_pairs"] = pairs
-        share = pairs["explained_share"]
-        if share is not None and share < settings.min_explained_pairs:
+        share, weighted = pairs["explained_share"], pairs["explained_inlier_share"]
+        if share is not None and (share < settings.min_explained_pairs or weighted < settings.min_explained_inliers):
             worst = ", ".join(f"({w['pair'][0]}, {w['pair'][1]}) {100 * w['explained']:.0f} %"
                               for w in pairs["least_explained"][:3])
+            bars = []
+            if share < settings.min_explained_pairs:
+                bars.append(f"checks.min_explained_pairs={settings.min_explained_pairs:g}")
+            if weighted < settings.min_explained_inliers:
+                bars.append(f"checks.min_explained_inliers={settings.min_explained_inliers:g}")
             warnings.append(f"the model explains only {pairs['explained_pairs']} of the {pairs['pairs']} verified pairs "
-                            f"of its images ({100 * share:.0f} %, below checks.min_explained_pairs="
-                            f"{settings.min_explained_pairs:g}: a pair is explained when "
+                            f"of its images ({100 * share:.0f} %, holding {100 * weighted:.0f} % of their inlier "
+                            f"matches; below {' and '.join(bars)}: a pair is explained when "
                             f"{100 * settings.pair_min_explained:.0f} % of its inlier matches lie within "
                             f"{settings.pair_max_error_px:g} px of the model's epipolar geometry; least explained: "
                             f"{worst}); wrong pairs (a symmetric or repetitive scene) may have built a wrong model")

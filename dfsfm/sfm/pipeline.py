@@ -802,42 +802,55 @@ def _global_fallback(cfg: DictConfig, settings: RunSettings, db_path: Path, imag
     do not connect): build the global mapper's model of the same verified pairs (rotation
     averaging needs pairs, not tracks) and keep it when it registers more images and its epipolar
     geometry explains at least `checks.min_explained_pairs` of the verified pairs of its images (a
-    model built on a symmetric object's wrong pairs explains few). Records the comparison in
+    model built on a symmetric object's wrong pairs explains few; `_replaces`). Records the comparison in
     `summary["mapping_fallback"]`."""
     checks = settings.checks
     found = _global_models(cfg, settings.mapping, db_path, images, models_dir / "global", refine_distortion, rejected,
                            " (fallback)")
     before = max((m.num_reg_images() for m in models.values()), default=0)
-    record = {"incremental_registered": before, "global_registered": 0, "explained_share": None, "kept": False}
+    record = {"incremental_registered": before, "global_registered": 0, "explained_share": None,
+              "explained_inlier_share": None, "kept": False}
     if found:
         best = min(found.values(), key=_model_rank)
-        share, kept = _replaces(best, db_path, checks, before)
-        record.update(global_registered=best.num_reg_images(), explained_share=share, kept=kept)
+        shares, kept = _replaces(best, db_path, checks, before)
+        record.update(global_registered=best.num_reg_images(), **shares, kept=kept)
     summary["mapping_fallback"] = record
     if record["kept"]:
         log.info("mapping: the incremental mapper registered %d of %d images; the global mapper's model registers "
-                 "%d and explains %.0f %% of its verified pairs: kept", before, len(images.names),
-                 record["global_registered"], 100 * record["explained_share"])
+                 "%d and explains %s: kept", before, len(images.names), record["global_registered"],
+                 _explained(record))
         return found
     if found:
-        log.info("mapping: the global mapper's model (%d images, %s of its verified pairs explained) is not kept "
-                 "(checks.min_explained_pairs=%g)", record["global_registered"],
-                 "none" if record["explained_share"] is None else f"{100 * record['explained_share']:.0f} %",
-                 checks.min_explained_pairs)
+        log.info("mapping: the global mapper's model (%d images) explains %s: not kept (checks.min_explained_pairs=%g)",
+                 record["global_registered"], _explained(record), checks.min_explained_pairs)
     return models
 
 
-def _replaces(model, db_path: Path, checks, registered_before: int) -> tuple[float | None, bool]:
+def _replaces(model, db_path: Path, checks, registered_before: int) -> tuple[dict, bool]:
     """A fallback's best `model` against the models it would replace, which registered
-    `registered_before` images: the share of the verified pairs of its images that its epipolar
-    geometry explains (`verified_pair_agreement`, None without such pairs), and whether it is kept:
-    it registers more images and explains at least `checks.min_explained_pairs`."""
+    `registered_before` images: `{"explained_share", "explained_inlier_share"}`, the share of the
+    verified pairs of its images that its epipolar geometry explains and the share of their inlier
+    matches in those pairs (`verified_pair_agreement`; None without such pairs), and whether it is
+    kept: it registers more images and explains at least `checks.min_explained_pairs` of the pairs.
+    The inlier share decides nothing here: on the low-textured rings the global models below
+    `checks.min_explained_inliers` are wrong in part (a few views 10-100 deg off) and the
+    incremental models they would give way to leave half the views out; the final model's check
+    flags them (`evidence.model_evidence`)."""
     from .evidence import verified_pair_agreement
 
-    share = verified_pair_agreement(model, db_path, checks.pair_max_error_px,
-                                    checks.pair_min_explained)["explained_share"]
-    return share, model.num_reg_images() > registered_before and share is not None and \
+    found = verified_pair_agreement(model, db_path, checks.pair_max_error_px, checks.pair_min_explained)
+    shares = {k: found[k] for k in ("explained_share", "explained_inlier_share")}
+    share = shares["explained_share"]
+    return shares, model.num_reg_images() > registered_before and share is not None and \
         share >= checks.min_explained_pairs
+
+
+def _explained(record: dict) -> str:
+    """'N % of its verified pairs (M % of their inliers)' of a fallback's record."""
+    if record.get("explained_share") is None:
+        return "none of its verified pairs"
+    return (f"{100 * record['explained_share']:.0f} % of its verified pairs "
+            f"({100 * record['explained_inlier_share']:.0f} % of their inliers)")
 
 
 def _wants_matcher_fallback(cfg: DictConfig, mapping: MappingSettings, ranked, n_images: int) -> bool:
@@ -873,7 +886,7 @@ def _matcher_fallback(cfg: DictConfig, settings: RunSettings, images: ImageSet, 
     shutil.rmtree(sub, ignore_errors=True)
     sub.mkdir(parents=True)
     record = {"matcher": name, "registered_before": before, "registered": 0, "explained_share": None,
-              "kept": False}
+              "explained_inlier_share": None, "kept": False}
     sub_summary, sub_stages, found = {}, StageLog(), None
     try:
         try:
@@ -882,8 +895,8 @@ def _matcher_fallback(cfg: DictConfig, settings: RunSettings, images: ImageSet, 
             record["error"] = str(e)
         if found is not None:
             best = found[0][0]
-            share, kept = _replaces(best, found[1], checks, before)
-            record.update(registered=best.num_reg_images(), explained_share=share, kept=kept)
+            shares, kept = _replaces(best, found[1], checks, before)
+            record.update(registered=best.num_reg_images(), **shares, kept=kept)
         stages.stages.update({f"fallback_{k}": v for k, v in sub_stages.stages.items()})
         if record["kept"]:
             record["replaced"] = {k: summary[k] for k in ("matcher", "pairs", "matches", "verified_pairs",
@@ -896,12 +909,10 @@ def _matcher_fallback(cfg: DictConfig, settings: RunSettings, images: ImageSet, 
         shutil.rmtree(sub, ignore_errors=True)
     summary["matcher_fallback"] = record
     if record["kept"]:
-        log.info("mapping: %s's model registers %d images and explains %.0f %% of its verified pairs: kept", name,
-                 record["registered"], 100 * record["explained_share"])
+        log.info("mapping: %s's model registers %d images and explains %s: kept", name, record["registered"],
+                 _explained(record))
         return found
-    log.info("mapping: %s's model (%d images, %s of its verified pairs explained) is not kept", name,
-             record["registered"], "none" if record["explained_share"] is None
-             else f"{100 * record['explained_share']:.0f} %")
+    log.info("mapping: %s's model (%d images) explains %s: not kept", name, record["registered"], _explained(record))
     return None
 
 
