@@ -294,7 +294,7 @@ def test_a_wrong_model_disagrees_with_the_verified_pairs(coarse_run, capsys):
     assert summary["warnings"] == [] and next(iter(summary["evidence"]["focal"].values()))["rel_sigma"] < 0.01
     print_summary(summary)
     line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("checks"))
-    assert "verified pairs explained" in line and line.endswith("ok")
+    assert "verified pairs explained" in line and "% of inliers)" in line and line.endswith("ok")
     rec = colmap.read_reconstruction(out / "coarse")
     right = verified_pair_agreement(rec, out / "database.db")
     assert right["pairs"] == summary["evidence"]["verified_pairs"]["pairs"] > 8
