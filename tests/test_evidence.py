@@ -31,14 +31,23 @@ def _unknown_focal_model(tmp_path, **scene):
     return rec, true
 
 
-@pytest.mark.parametrize("lens", ["long", "normal"])
+@pytest.mark.parametrize("lens", ["long", "normal", "very_long"])
 def test_a_long_lens_focal_is_flagged_as_undetermined(tmp_path, lens):
     """A focal of 10 x the image width (5.7 deg field of view, 15 deg of orbit from 40 m) is left
     uncertain by ~7 % by exact tracks with 0.3 px of noise: flagged, naming the option and the
-    way out; a 60 deg lens on the same kind of scene is fixed to 0.2 % and not flagged."""
-    scene = ({"fov_deg": 5.7, "orbit_radius": 40.0, "orbit_arc_deg": 15.0} if lens == "long"
-             else {"fov_deg": 60.0, "orbit_radius": 4.5, "orbit_arc_deg": 60.0})
+    way out; a 60 deg lens on the same kind of scene is fixed to 0.2 % and not flagged. At 38 x
+    the width (1.5 deg, 4 deg of orbit from 150 m) the problem is rank-deficient and the
+    covariance cannot be estimated at all: flagged as well, not passed over."""
+    scene = {"long": {"fov_deg": 5.7, "orbit_radius": 40.0, "orbit_arc_deg": 15.0},
+             "normal": {"fov_deg": 60.0, "orbit_radius": 4.5, "orbit_arc_deg": 60.0},
+             "very_long": {"fov_deg": 1.5, "orbit_radius": 150.0, "orbit_arc_deg": 4.0}}[lens]
     rec, true = _unknown_focal_model(tmp_path, **scene)
+    if lens == "very_long":
+        assert true / 320 > 30 and focal_determination(rec)[1]["rel_sigma"] is None
+        _, warnings = model_evidence(rec, None, CheckSettings())
+        assert len(warnings) == 1 and "cannot be estimated" in warnings[0] and "rank-deficient" in warnings[0]
+        assert "camera.known_intrinsics=true" in warnings[0]
+        return
     focal = focal_determination(rec)[1]
     assert focal["observations"] > 1000
     evidence, warnings = model_evidence(rec, None, CheckSettings())

@@ -17,7 +17,9 @@ reported as a success (`summary.json` `evidence` and `warnings`, the console, th
   image side) images nearly affinely: focal length and distance trade against each other and
   the poses rotate with them, so the solution is one of many that fit as well (the issue's
   long-lens scene: every pose 23 deg off, focal 76 % off, reprojection errors as small as on a
-  right model).
+  right model). Where the covariance cannot be estimated at all (a rank-deficient problem: the
+  hard benchmark's long lens, 10 x the side, with quantized tracks), nothing shows the focal is
+  determined, and the run says so too.
 """
 
 from __future__ import annotations
@@ -148,7 +150,17 @@ def model_evidence(rec, db_path, settings: CheckSettings, intrinsics_known: bool
     if not intrinsics_known:
         focal = focal_determination(rec, refine_principal_point, refine_distortion, num_threads)
         evidence["focal"] = focal
+        seen = {rec.images[i].camera_id for i in rec.reg_image_ids()}
         for cid, f in sorted(focal.items()):
+            if f["rel_sigma"] is None and cid in seen:
+                cam = rec.cameras[cid]
+                warnings.append(f"camera {cid} ({cam.width}x{cam.height}): the covariance of the final bundle adjustment "
+                                f"cannot be estimated (its problem is rank-deficient: poses, points and intrinsics "
+                                f"together are not fixed by the tracks), so nothing shows that its focal length "
+                                f"{f['focal_px']:.0f} px ({f['focal_px'] / max(cam.width, cam.height):.2f} x the "
+                                f"longest side) is determined; with a long lens or little depth variation focal and "
+                                f"poses trade against each other, so poses may be wrong too: give the intrinsics "
+                                f"(camera.known_intrinsics=true) or more views with wider baselines")
             if f["rel_sigma"] is not None and f["rel_sigma"] > settings.focal_max_rel_sigma:
                 cam = rec.cameras[cid]
                 warnings.append(f"camera {cid} ({cam.width}x{cam.height}): the tracks do not determine its focal length "
