@@ -78,13 +78,16 @@ def test_camera_mode_auto(tmp_path):
 
 
 def test_focal_guard_flags_collapsed_and_runaway_focals():
+    """A focal too long also says what field of view it would mean: a long lens (13.6 x the side,
+    the hard benchmark's) is the other explanation."""
     rec = pycolmap.Reconstruction()
-    for cid, f in ((1, 700.0), (2, 60.0), (3, 2e6)):
+    for cid, f in ((1, 700.0), (2, 60.0), (3, 2e6), (4, 13.6 * 640)):
         rec.add_camera_with_trivial_rig(camera_to_colmap(Camera("SIMPLE_RADIAL", 640, 480, np.array([f, 319.5, 239.5, 0])), cid))
     warnings = focal_warnings(rec, (0.25, 6.0))
-    assert len(warnings) == 2
-    assert warnings[0].startswith("camera 2") and "0.09 x" in warnings[0]
+    assert len(warnings) == 3
+    assert warnings[0].startswith("camera 2") and "0.09 x" in warnings[0] and "field of view" not in warnings[0]
     assert warnings[1].startswith("camera 3")
+    assert warnings[2].startswith("camera 4") and "13.60 x" in warnings[2] and "under 4.2 deg" in warnings[2]
 
 
 def test_distortion_is_refined_only_when_the_matches_reach_the_outer_image():
@@ -218,3 +221,4 @@ def test_principal_point_options_are_checked():
                        ("principal_point_min_effect", 0)]:
         with pytest.raises(SfMError, match=f"camera.{key}="):
             validate_config(cfg(**{f"camera.{key}": value}))
+

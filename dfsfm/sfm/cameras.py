@@ -116,7 +116,10 @@ def focal_warnings(rec, plausible_ratio) -> list[str]:
         if not lo <= ratio <= hi:
             out.append(f"camera {cid} ({cam.width}x{cam.height}): refined focal {float(cam.focal.max()):.1f} px "
                        f"is {ratio:.2f} x the longest image side, outside camera.plausible_focal_ratio="
-                       f"[{lo}, {hi}]; the model is likely wrong")
+                       f"[{lo}, {hi}]; the model is likely wrong"
+                       + (" unless the lens is that long (a field of view under "
+                          f"{2 * np.degrees(np.arctan(0.5 / ratio)):.1f} deg): the evidence checks say "
+                          f"whether the tracks determine it" if ratio > hi else ""))
     return out
 
 
