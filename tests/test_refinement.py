@@ -590,3 +590,4 @@ def test_refinement_of_a_right_model_is_never_undone(scene, coarse, tmp_path):
     for h in summary["refinement"]:
         e = h["explained_pairs"]
         assert "undone" not in h and e["pairs"] > 10 and e["explained"] == e["before"] == e["pairs"], e
+        assert e["inlier_share"] == e["inlier_share_before"] == 1.0, e

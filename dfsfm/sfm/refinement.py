@@ -879,7 +879,9 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
                 now = agreement()
                 lost = guard["explained_pairs"] - now["explained_pairs"]
                 stat["explained_pairs"] = {"pairs": now["pairs"], "explained": now["explained_pairs"],
-                                           "before": guard["explained_pairs"]}
+                                           "before": guard["explained_pairs"],
+                                           "inlier_share": now["explained_inlier_share"],
+                                           "inlier_share_before": guard["explained_inlier_share"]}
                 if lost >= 1 and lost >= settings.max_explained_drop * max(guard["pairs"], 1):
                     undone = (f"refinement iteration {it} left the model explaining {now['explained_pairs']} of its "
                               f"{now['pairs']} verified pairs, {lost} fewer than before it "
