@@ -7,8 +7,8 @@ reported as a success (`summary.json` `evidence` and `warnings`, the console, th
   pairs that passed verification (a symmetric object's far side) and a model built on them
   disagree with the rest. Weighted by inliers: a wrong model can still explain most pairs when the
   pairs it leaves out are few but strong (the low-textured ring seed 5: 77 % of its pairs, holding
-  87 % of their inlier matches, with half the ring turned 90 deg), while a right one leaves out
-  only weak, wrong pairs (98-100 %).
+  87 % of their inlier matches, with six of its 16 views turned 90 deg), while a right one leaves out
+  only weak, wrong pairs (97-100 %).
 - **Observations per image.** A right model of the development scenes has 439 (temple_sparse) to
   6,074 (lund_door) observations per registered image, the embedded textured scene 512; the
   embedded texture-poor scene's model, whose focal is 17 % off, 44.
