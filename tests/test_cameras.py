@@ -221,4 +221,3 @@ def test_principal_point_options_are_checked():
                        ("principal_point_min_effect", 0)]:
         with pytest.raises(SfMError, match=f"camera.{key}="):
             validate_config(cfg(**{f"camera.{key}": value}))
-

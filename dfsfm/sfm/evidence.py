@@ -133,7 +133,8 @@ def model_evidence(rec, db_path, settings: CheckSettings, intrinsics_known: bool
         pairs = verified_pair_agreement(rec, db_path, settings.pair_max_error_px, settings.pair_min_explained)
         evidence["verified_pairs"] = pairs
         share, weighted = pairs["explained_share"], pairs["explained_inlier_share"]
-        if share is not None and (share < settings.min_explained_pairs or weighted < settings.min_explained_inliers):
+        if share is not None and (share < settings.min_explained_pairs
+                                  or weighted < settings.min_explained_inliers):
             worst = ", ".join(f"({w['pair'][0]}, {w['pair'][1]}) {100 * w['explained']:.0f} %"
                               for w in pairs["least_explained"][:3])
             bars = []
@@ -152,21 +153,19 @@ def model_evidence(rec, db_path, settings: CheckSettings, intrinsics_known: bool
         evidence["focal"] = focal
         seen = {rec.images[i].camera_id for i in rec.reg_image_ids()}
         for cid, f in sorted(focal.items()):
+            cam = rec.cameras[cid]
+            value = f"{f['focal_px']:.0f} px ({f['focal_px'] / max(cam.width, cam.height):.2f} x the longest side)"
             if f["rel_sigma"] is None and cid in seen:
-                cam = rec.cameras[cid]
-                warnings.append(f"camera {cid} ({cam.width}x{cam.height}): the covariance of the final bundle adjustment "
-                                f"cannot be estimated (its problem is rank-deficient: poses, points and intrinsics "
-                                f"together are not fixed by the tracks), so nothing shows that its focal length "
-                                f"{f['focal_px']:.0f} px ({f['focal_px'] / max(cam.width, cam.height):.2f} x the "
-                                f"longest side) is determined; with a long lens or little depth variation focal and "
-                                f"poses trade against each other, so poses may be wrong too: give the intrinsics "
-                                f"(camera.known_intrinsics=true) or more views with wider baselines")
-            if f["rel_sigma"] is not None and f["rel_sigma"] > settings.focal_max_rel_sigma:
-                cam = rec.cameras[cid]
-                warnings.append(f"camera {cid} ({cam.width}x{cam.height}): the tracks do not determine its focal length "
-                                f"{f['focal_px']:.0f} px ({f['focal_px'] / max(cam.width, cam.height):.2f} x the longest "
-                                f"side): standard deviation {100 * f['rel_sigma']:.1f} % > checks.focal_max_rel_sigma="
-                                f"{100 * settings.focal_max_rel_sigma:g} %; with a long lens or little depth "
-                                f"variation focal and poses trade against each other, so poses may be wrong too: "
-                                f"give the intrinsics (camera.known_intrinsics=true) or more views with wider baselines")
+                why = (f"the covariance of the final bundle adjustment cannot be estimated (its problem is "
+                       f"rank-deficient: poses, points and intrinsics together are not fixed by the tracks), so "
+                       f"nothing shows that its focal length {value} is determined")
+            elif f["rel_sigma"] is not None and f["rel_sigma"] > settings.focal_max_rel_sigma:
+                why = (f"the tracks do not determine its focal length {value}: standard deviation "
+                       f"{100 * f['rel_sigma']:.1f} % > checks.focal_max_rel_sigma="
+                       f"{100 * settings.focal_max_rel_sigma:g} %")
+            else:
+                continue
+            warnings.append(f"camera {cid} ({cam.width}x{cam.height}): {why}; with a long lens or little depth "
+                            f"variation focal and poses trade against each other, so poses may be wrong too: give "
+                            f"the intrinsics (camera.known_intrinsics=true) or more views with wider baselines")
     return evidence, warnings
