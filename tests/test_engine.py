@@ -1,8 +1,10 @@
-"""The engine (`engine=local|ray`, dfsfm/sfm/engine.py): its settings, the local engine, and a run on
-a local 2-worker Ray cluster that builds the model the local run builds (same pairs, matches
-within 1e-3 px, refined poses within 1e-6)."""
+"""The engine (`engine=local|ray`, dfsfm/sfm/engine.py): its settings, the local engine, and runs
+with 2 workers on a Ray cluster of two nodes on this machine (ray.cluster_utils) that build the
+model the local run builds (same pairs, matches within 1e-3 px, refined poses within 1e-6), each
+stage's workers on both nodes."""
 
 import importlib.util
+import json
 
 import numpy as np
 import pytest
@@ -94,19 +96,72 @@ def test_a_ray_engine_starts_ray_and_shuts_down_what_it_started():
         with pytest.raises(ValueError, match="substring not found"):  # a worker's error, as its own type
             dict(engine.map(work, "index", ["a", "zz"]))
         assert engine.describe()["cluster"]["cpus"] >= 2
+        engine.release("letters")  # one node: the SPREAD actors share it
+        assert engine.placement["letters"]["actors"] == 2 and engine.placement["letters"]["nodes"] == 1
+        assert engine.describe()["placement"] == engine.placement
     finally:
         engine.close()
     assert not ray.is_initialized()
 
 
+@needs_ray
+@pytest.mark.parametrize("cause, hint", [
+    ("Failed to connect to GCS. ray.exceptions.AuthenticationError: RPC error: InvalidAuthToken: missing", True),
+    ("Failed to connect to GCS within 60 seconds", False),
+])
+def test_a_cluster_that_refuses_a_missing_token_says_how_to_send_it(monkeypatch, cause, hint):
+    def refuse(**kwargs):  # what ray.init raises (Ray's message is the cause of its ConnectionError)
+        try:
+            raise RuntimeError(cause)
+        except RuntimeError as e:
+            raise ConnectionError(f"Failed to connect to Ray cluster at {kwargs['address']}") from e
+
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", refuse)
+    with pytest.raises(ValueError, match=r"engine\.address=10\.0\.0\.1:6390: Ray did not start or connect") as e:
+        make_engine(EngineSettings(name="ray", address="10.0.0.1:6390"))
+    assert ("RAY_AUTH_MODE=token" in str(e.value)) == hint
+
+
 @pytest.fixture(scope="module")
 def cluster():
-    """A local Ray of 2 CPUs for the module's runs (a run that joins it leaves it running)."""
+    """A Ray cluster of two nodes of 1 CPU each, on this machine, for the module's runs: they join
+    it by its address (`engine.address=HOST:PORT`) and leave it running. Two workers of 1 CPU each
+    fit only one to a node."""
+    from ray.cluster_utils import Cluster
+
     if ray.is_initialized():
         ray.shutdown()
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    yield
-    ray.shutdown()
+    nodes = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+    try:
+        nodes.add_node(num_cpus=1)
+        nodes.wait_for_nodes()
+        yield nodes
+    finally:
+        if ray.is_initialized():
+            ray.shutdown()
+        nodes.shutdown()
+
+
+def alive(nodes) -> int:
+    """The cluster's nodes whose processes all run."""
+    return sum(node.remaining_processes_alive() for node in nodes.list_all_nodes())
+
+
+@needs_ray
+def test_auto_joins_the_cluster_and_leaves_it_running(cluster, monkeypatch):
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)  # auto: the address the head wrote, as after `ray start`
+    engine = make_engine(EngineSettings(name="ray", address="auto", num_workers=2))
+    try:
+        assert engine.started and engine.describe()["cluster"] == {"nodes": 2, "cpus": 2.0, "gpus": 0.0}
+        got = dict(engine.map(Work("letters", str, ("abcabc",)), "count", ["a", "b", "x"]))
+        assert got == {0: 2, 1: 2, 2: 0}
+        engine.release("letters")
+        assert engine.placement["letters"]["nodes"] == 2  # one worker on each node
+        assert sorted(engine.placement["letters"]["actors_by_node"].values()) == [1, 1]
+    finally:
+        engine.close()
+    assert not ray.is_initialized() and alive(cluster) == 2  # disconnected; the cluster runs on
 
 
 @pytest.fixture(scope="module")
@@ -119,21 +174,30 @@ def runs(cluster, tmp_path_factory):
                                      orbit_arc_deg=80.0, megadepth=False, ply=False), progress=False)
     common = {"images": str(scene), "refine.iterations": 2, "refine.ba_ta_rounds": 1,
               "refine.chunk_observations": 300, "report": "false"}
-    ray_options = {"engine": "ray", "engine.num_workers": 2, "engine.chunk_pairs": 4}
+    ray_options = {"engine": "ray", "engine.address": cluster.address, "engine.num_workers": 2,
+                   "engine.chunk_pairs": 4}
     out = {}
     for name, options in [("local", {}), ("ray", ray_options),
                           ("ray_no_store", {**ray_options, "refine.feature_store": "false"})]:
         cfg = sfm_config(output=str(root / name), **common, **options)
         out[name] = (run_sfm(cfg, progress=False), root / name)
-        assert ray.is_initialized()  # not this run's Ray: left running
+        assert not ray.is_initialized() and alive(cluster) == 2  # a cluster the run joined: left running
     return out
 
 
 @needs_ray
-def test_ray_builds_the_local_model(runs):
+def test_ray_builds_the_local_model(runs, cluster):
     (local, ldir), (remote, rdir) = runs["local"], runs["ray"]
     assert remote["engine"]["name"] == "ray" and remote["engine"]["workers"] == 2
     assert remote["engine"]["cluster"]["cpus"] == 2 and local["engine"] == {"name": "local"}
+    # two nodes, and each stage's two workers on both
+    assert remote["engine"]["cluster"]["nodes"] == 2 and remote["engine"]["address"] == cluster.address
+    for name in ("ray", "ray_no_store"):
+        placement = runs[name][0]["engine"]["placement"]
+        assert sorted(placement) == ["matcher", "refiner"], name
+        for key, where in placement.items():
+            assert where["actors"] == 2 and where["nodes"] == 2, (name, key, where)
+        assert json.loads((runs[name][1] / "summary.json").read_text())["engine"]["placement"] == placement
     assert remote["pairs"] == local["pairs"] and remote["matches"] == local["matches"]
     # the same pairs and matches
     key = instantiate(sfm_config().matcher).config_key()

@@ -34,7 +34,7 @@ class EngineSettings:
     """`engine`, checked: `local` (this process) or `ray` (actors of a Ray cluster)."""
 
     name: str = "local"  # one of ENGINES
-    address: str | None = None  # ray: None starts a local Ray (ray.init()); "auto" or "ray://host:10001" joins one
+    address: str | None = None  # ray: None starts a local Ray; "auto", "HOST:PORT" (GCS), "ray://HOST:10001" join one
     num_workers: int = 2  # ray: actors per stage
     num_cpus_per_worker: float = 1.0  # ray: CPUs each actor asks for (and its torch threads)
     num_gpus_per_worker: float = 0.0  # ray: GPUs each actor asks for; > 0: its models run on cuda
@@ -51,7 +51,7 @@ class EngineSettings:
             return cls()
         address = engine.get("address")
         require(address, "engine.address", lambda v: v is None or (isinstance(v, str) and v.strip() != ""),
-                "null (a local Ray), auto or ray://HOST:PORT", number=False)
+                "null (a local Ray), auto, HOST:PORT or ray://HOST:PORT", number=False)
         workers = engine.get("num_workers", cls.num_workers)
         require(workers, "engine.num_workers", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1")
         cpus = engine.get("num_cpus_per_worker", cls.num_cpus_per_worker)
@@ -138,14 +138,27 @@ class _Holder:
     def call(self, method: str, item, *shared):
         return getattr(self.obj, method)(item, *shared)
 
+    def node(self) -> str:
+        """The id of the Ray node this actor runs on (for the record of where a pool ran)."""
+        import ray
+
+        return ray.get_runtime_context().get_node_id()
+
 
 class RayEngine:
     """Chunks as tasks of Ray actors: `num_workers` actors per worker pool (`Work.key`), each asking
     for `num_cpus_per_worker` CPUs and `num_gpus_per_worker` GPUs. Each actor gets the next chunk
     when it finishes one; results are yielded as they come in, with their index (a stage puts them
-    back in order). Ray is started here (`address=None`: a new local Ray of this machine's cores,
-    at least the workers' CPUs) or joined (`auto`, `ray://...`), and shut down by `close` only when
-    this engine started it; a Ray this process runs already is used as it is."""
+    back in order). The actors of a pool are spread over the cluster's nodes (Ray's SPREAD
+    strategy: on one node they all land there). Ray is started here (`address=None`: a new local
+    Ray of this machine's cores, at least the workers' CPUs) or joined (`auto`, `HOST:PORT`,
+    `ray://...`), and `close` disconnects from it only when this engine called `ray.init`: a local
+    Ray it started ends with it, a cluster it joined keeps running; a Ray this process runs already
+    is used as it is.
+
+    `placement` records where each pool's actors ran: {key: {"actors", "nodes" (distinct),
+    "actors_by_node" {node id: actors}}}, asked of each actor once (`_Holder.node`, queued behind
+    its build) and read when the pool is released."""
 
     name = "ray"
     distributed = True
@@ -158,6 +171,8 @@ class RayEngine:
         self.settings = settings
         self._ray = ray
         self._pools: dict[str, list] = {}
+        self._nodes: dict[str, list] = {}  # key: each actor's `node()` reference, read by `release`
+        self.placement: dict[str, dict] = {}
         self.started = False
         if not ray.is_initialized():
             kwargs: dict = {"include_dashboard": False, "log_to_driver": True, "logging_level": logging.WARNING,
@@ -171,18 +186,39 @@ class RayEngine:
             try:
                 ray.init(**kwargs)
             except Exception as e:  # noqa: BLE001 - a cluster that cannot be reached: the option's error
+                hint = _TOKEN_HINT if _refused_token(e) else ""
                 raise ValueError(f"engine.address={settings.address}: Ray did not start or connect: "
-                                 f"{type(e).__name__}: {e}") from e
+                                 f"{type(e).__name__}: {e}{hint}") from e
             self.started = True
         self.workers = settings.num_workers
 
     def _pool(self, work: Work) -> list:
         if work.key not in self._pools:
             s = self.settings
-            actor = self._ray.remote(_Holder).options(num_cpus=s.num_cpus_per_worker, num_gpus=s.num_gpus_per_worker)
+            actor = self._ray.remote(_Holder).options(num_cpus=s.num_cpus_per_worker, num_gpus=s.num_gpus_per_worker,
+                                                      scheduling_strategy="SPREAD")
             threads = max(1, int(s.num_cpus_per_worker))
-            self._pools[work.key] = [actor.remote(work.build, work.args, threads) for _ in range(s.num_workers)]
+            actors = [actor.remote(work.build, work.args, threads) for _ in range(s.num_workers)]
+            self._pools[work.key] = actors
+            self._nodes[work.key] = [a.node.remote() for a in actors]  # answered once each actor is built
         return self._pools[work.key]
+
+    def _record_placement(self, key: str, wait_s: float = 5.0) -> None:
+        """`placement[key]` from the actors' answers. An actor still building after `wait_s` (one
+        that got no task) or one that died is left out of `actors_by_node`, not waited for."""
+        refs = self._nodes.pop(key, [])
+        if not refs:
+            return
+        ray = self._ray
+        ready, _ = ray.wait(refs, num_returns=len(refs), timeout=wait_s)
+        by_node: dict[str, int] = {}
+        for ref in ready:
+            try:
+                node = ray.get(ref)
+            except Exception:  # noqa: BLE001 - an actor whose build failed: the stage reports that
+                continue
+            by_node[node] = by_node.get(node, 0) + 1
+        self.placement[key] = {"actors": len(refs), "nodes": len(by_node), "actors_by_node": by_node}
 
     def map(self, work: Work, method: str, items: Sequence, shared: tuple = (), local=None
             ) -> Iterator[tuple[int, Any]]:
@@ -220,15 +256,24 @@ class RayEngine:
                     pass
 
     def release(self, key: str) -> None:
-        """End the actors of `key` (their models' memory, and GPUs, go back to the cluster)."""
+        """End the actors of `key` (their models' memory, and GPUs, go back to the cluster), after
+        recording where they ran."""
+        try:
+            self._record_placement(key)
+        except Exception:  # noqa: BLE001 - the record only
+            log.debug("ray: the nodes of the %s workers are not known", key, exc_info=True)
         for actor in self._pools.pop(key, []):
             self._ray.kill(actor)
 
     def describe(self) -> dict:
+        """What summary.json records of the engine: the settings, the cluster's live nodes, CPUs
+        and GPUs, and `placement`. A run takes this dict before its stages; `placement` is the
+        engine's own dict, filled in as each pool is released, so the summary written at the end
+        says where the matcher's and the refiner's actors ran."""
         s = self.settings
         out = {"name": self.name, "address": s.address, "workers": s.num_workers,
                "num_cpus_per_worker": s.num_cpus_per_worker, "num_gpus_per_worker": s.num_gpus_per_worker,
-               "chunk_pairs": s.chunk_pairs}
+               "chunk_pairs": s.chunk_pairs, "placement": self.placement}
         try:
             resources = self._ray.cluster_resources()
             out["cluster"] = {"nodes": len([n for n in self._ray.nodes() if n.get("Alive")]),
@@ -253,6 +298,23 @@ class RayEngine:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+_TOKEN_HINT = ("; the cluster asks for its token (Ray's token authentication), which Ray sends to an address "
+               "given as HOST:PORT only with RAY_AUTH_MODE=token in the environment (the token in "
+               "~/.ray/auth_token or RAY_AUTH_TOKEN); engine.address=auto on a node of the cluster sends it")
+
+
+def _refused_token(e: BaseException | None) -> bool:
+    """Whether a failed connection was the cluster refusing a missing token. Ray's own message is
+    the cause of the cause, below a ConnectionError that names only the address."""
+    seen: set[int] = set()
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        if type(e).__name__ == "AuthenticationError" or "InvalidAuthToken" in str(e):
+            return True
+        e = e.__cause__ or e.__context__
+    return False
 
 
 def make_engine(settings: EngineSettings) -> LocalEngine | RayEngine:
