@@ -73,6 +73,10 @@ def test_evaluate_tiny_synthetic(tiny):
     assert pr["images"] == 5 and pr["used_pairs"] > 0
     assert pr["top_k"][4] == {"recall": 1.0, "selected": 1.0, "missed": []}
     assert pr["top_k"][1]["selected"] < 1.0 and 0 <= pr["top_k"][1]["recall"] <= 1.0
+    # the run's verified pairs graded by the true poses: on a textured render the strong ones are
+    # right (the widest pair, few inliers, may not be)
+    vp = row["verified_pairs"]
+    assert vp["right"] >= 8 and vp["right"] + vp["wrong"] <= 10 and vp["wrong_inlier_share"] < 0.1
     report = base / "report"
     scene = json.loads((report / "scenes" / "dfsfm" / "textured.json").read_text())
     assert scene["auc"] == auc and scene["run_dir"] == row["run_dir"]
@@ -86,6 +90,8 @@ def test_evaluate_tiny_synthetic(tiny):
     assert (report / "auc_vs_iteration.png").stat().st_size > 1000
     rows = list(csv.reader((report / "per_scene.csv").open()))
     assert rows[0][:3] == ["method", "scene", "bag"] and len(rows) == 2
+    assert rows[1][rows[0].index("verified_pairs_wrong")] == str(vp["wrong"])
+    assert "wrong pairs" in md and f"| {vp['wrong']}/{vp['right'] + vp['wrong']} |" in md  # wrong / verified
     assert (report / "summary.csv").is_file() and (report / "auc_vs_threshold.png").stat().st_size > 1000
     assert json.loads((report / "results.json").read_text())["summary"]["dfsfm"]["units"] == 1
 

@@ -212,6 +212,14 @@ def unit_metrics(unit: EvalUnit, result: RunResult, auc_thresholds, gt_cache: di
 
                 out["uncertainty"] = uncertainty_checks(result.run_dir, unit.gt_poses, unit.intrinsics, depths)
     out["per_iteration"] = iters
+    if result.status == "ok" and unit.intrinsics is not None and (result.run_dir / "database.db").is_file():
+        from .pair_truth import grade_pairs, pair_counts
+
+        try:  # the run's verified pairs graded by the true poses: how many wrong ones passed verification
+            out["verified_pairs"] = pair_counts(grade_pairs(result.run_dir / "database.db", unit.gt_poses,
+                                                            unit.intrinsics, tolerance_px=None))
+        except Exception as e:  # noqa: BLE001 - a database this study cannot read: the metric is left out
+            log.warning("%s: the verified pairs were not graded (%s: %s)", unit.id, type(e).__name__, e)
     stages = (result.summary or {}).get("stages", {})
     out["seconds"] = {k: float(v["seconds"]) for k, v in stages.items()}
     out["seconds_total"] = float(sum(out["seconds"].values()))

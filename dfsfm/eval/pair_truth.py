@@ -104,34 +104,54 @@ def closure(pairs: dict[tuple[int, int], np.ndarray], keypoints: dict[int, np.nd
     return closed
 
 
-def pair_truth(db_path: str | Path, scene_root: str | Path, max_error_px: float = 8.0,
-               tolerance_px: float = 8.0) -> list[dict]:
-    """One row per verified pair of the database whose images the scene folder has poses and
-    intrinsics for: names, `inliers`, `inlier_ratio`, `closure`, `right` and `true_within` (the
-    share of its inliers within `max_error_px` of the true epipolar geometry)."""
-    from ..data.scene import read_scene
+def grade_pairs(db_path: str | Path, poses: dict, intrinsics: dict, max_error_px: float = 8.0,
+                tolerance_px: float | None = 8.0) -> list[dict]:
+    """One row per verified pair of the database whose two images have a true pose (`poses`:
+    name -> cam_from_world `Pose`) and K (`intrinsics`: name -> 3x3): names, `inliers`,
+    `inlier_ratio`, `right` and `true_within` (the share of its inliers within `max_error_px` of
+    the true epipolar geometry), and `closure` unless `tolerance_px` is None."""
     from ..sfm.evidence import sampson_px
 
-    scene = read_scene(scene_root)
-    if not (scene.has_poses and scene.has_intrinsics):
-        raise ValueError(f"{scene_root}: pair_truth needs poses/ and intrins/ for every image")
-    truth = {v.name: (v.cam_from_world.matrix(), v.K) for v in scene.views}
     names, keypoints, found = _read_database(db_path)
-    found = {p: v for p, v in found.items() if names[p[0]] in truth and names[p[1]] in truth}
-    closed = closure({p: m for p, (m, _) in found.items()}, keypoints, tolerance_px)
+    found = {p: v for p, v in found.items()
+             if all(names[i] in poses and names[i] in intrinsics for i in p)}
+    closed = closure({p: m for p, (m, _) in found.items()}, keypoints, tolerance_px) \
+        if tolerance_px is not None else {}
     rows = []
     for (a, b), (m, raw) in found.items():
-        (Ta, Ka), (Tb, Kb) = truth[names[a]], truth[names[b]]
-        E = _essential(Ta, Tb)
+        Ka, Kb = (np.asarray(intrinsics[names[i]], np.float64) for i in (a, b))
+        E = _essential(poses[names[a]].matrix(), poses[names[b]].matrix())
         if E is None:
             continue
         xa = (keypoints[a][m[:, 0]] - Ka[:2, 2]) / np.diag(Ka)[:2]
         xb = (keypoints[b][m[:, 1]] - Kb[:2, 2]) / np.diag(Kb)[:2]
         err = sampson_px(E, xa, xb, 0.5 * (Ka[0, 0] + Kb[0, 0]))
-        rows.append({"pair": [names[a], names[b]], "inliers": len(m), "inlier_ratio": round(len(m) / max(raw, 1), 4),
-                     "closure": round(float(closed[a, b].mean()), 4), "right": bool(np.median(err) <= max_error_px),
-                     "true_within": round(float(np.mean(err <= max_error_px)), 4)})
+        row = {"pair": [names[a], names[b]], "inliers": len(m), "inlier_ratio": round(len(m) / max(raw, 1), 4),
+               "right": bool(np.median(err) <= max_error_px), "true_within": round(float(np.mean(err <= max_error_px)), 4)}
+        if tolerance_px is not None:
+            row["closure"] = round(float(closed[a, b].mean()), 4)
+        rows.append(row)
     return rows
+
+
+def pair_truth(db_path: str | Path, scene_root: str | Path, max_error_px: float = 8.0,
+               tolerance_px: float = 8.0) -> list[dict]:
+    """`grade_pairs` against a scene folder's poses/ and intrins/."""
+    from ..data.scene import read_scene
+
+    scene = read_scene(scene_root)
+    if not (scene.has_poses and scene.has_intrinsics):
+        raise ValueError(f"{scene_root}: pair_truth needs poses/ and intrins/ for every image")
+    return grade_pairs(db_path, {v.name: v.cam_from_world for v in scene.views},
+                       {v.name: v.K for v in scene.views}, max_error_px, tolerance_px)
+
+
+def pair_counts(rows: list[dict]) -> dict:
+    """Right and wrong verified pairs, and the wrong ones' share of all the pairs' inliers."""
+    wrong = [r for r in rows if not r["right"]]
+    inliers = sum(r["inliers"] for r in rows)
+    return {"right": len(rows) - len(wrong), "wrong": len(wrong),
+            "wrong_inlier_share": round(sum(r["inliers"] for r in wrong) / inliers, 4) if inliers else None}
 
 
 def separation(rows: list[dict], measure: str) -> dict:

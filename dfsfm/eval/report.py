@@ -166,17 +166,24 @@ def per_unit_table(results: dict) -> list[list[str]]:
     if not rows:
         return [["scene"]]
     aucs = list(rows[0]["auc"])
+    graded = any("verified_pairs" in r for r in rows)  # scenes with true intrinsics: wrong verified pairs
     header = (["scene", "method", "reg."] + [f"AUC@{float(t):g}°" for t in aucs]
-              + ["focal err. %", "points", "time s", "status"])
+              + ["focal err. %"] + (["wrong pairs"] if graded else []) + ["points", "time s", "status"])
     table = [header]
     for r in units_in_order(results):
         table.append([r["id"], r["method"], f"{r['registered']}/{r['images']}"]
                      + [f"{r['auc'][t]:.1f}" for t in aucs]
-                     + [_pct(r.get("focal_error_pct")), str(r["points"]), f"{r['seconds_total']:.1f}",
+                     + [_pct(r.get("focal_error_pct"))] + ([_wrong_pairs(r.get("verified_pairs"))] if graded else [])
+                     + [str(r["points"]), f"{r['seconds_total']:.1f}",
                         r["status"] + (f", {len(r['warnings'])} warning(s)" if r.get("warnings") else "")
                         + (f", by {r['fallback_matcher']}" if r.get("fallback_matcher") else "")
                         + (" (cached)" if r["cached"] else "")])
     return table
+
+
+def _wrong_pairs(v: dict | None) -> str:
+    """'wrong / verified pairs' of a run's graded pairs (`pair_truth.pair_counts`), '-' without."""
+    return "-" if not v else f"{v['wrong']}/{v['right'] + v['wrong']}"
 
 
 def markdown(table: list[list[str]]) -> str:
@@ -200,7 +207,8 @@ def per_unit_csv(results: dict) -> str:
     tri = next((r["triangulation"]["thresholds"] for r in rows if "triangulation" in r), [])
     header = (["method", "scene", "bag", "images", "registered", "registration_rate", "status"]
               + [f"auc@{t}" for t in aucs] + [f"accuracy@{t}" for t in tri] + [f"completeness@{t}" for t in tri]
-              + ["focal_error_pct", "points", "seconds_total"] + [f"seconds_{s}" for s in stages] + ["run_dir"])
+              + ["focal_error_pct", "verified_pairs_right", "verified_pairs_wrong", "points", "seconds_total"]
+              + [f"seconds_{s}" for s in stages] + ["run_dir"])
     table = [header]
     for r in rows:
         t = r.get("triangulation", {})
@@ -209,8 +217,9 @@ def per_unit_csv(results: dict) -> str:
                      + [f"{r['auc'][a]:.3f}" for a in aucs]
                      + [f"{t['accuracy'][x]:.3f}" if t else "" for x in tri]
                      + [f"{t['completeness'][x]:.3f}" if t else "" for x in tri]
-                     + ["" if r.get("focal_error_pct") is None else f"{r['focal_error_pct']:.3f}",
-                        r["points"], f"{r['seconds_total']:.2f}"]
+                     + ["" if r.get("focal_error_pct") is None else f"{r['focal_error_pct']:.3f}"]
+                     + [r["verified_pairs"][k] if r.get("verified_pairs") else "" for k in ("right", "wrong")]
+                     + [r["points"], f"{r['seconds_total']:.2f}"]
                      + [f"{r['seconds'].get(s, 0.0):.2f}" for s in stages] + [r["run_dir"]])
     return _csv([[str(c) for c in row] for row in table])
 
