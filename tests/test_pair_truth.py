@@ -86,3 +86,10 @@ def test_the_script_writes_its_rows_and_refuses_unpaired_scenes(study, tmp_path,
     with pytest.raises(SystemExit):
         main([str(db), str(db), "--scene", str(scene)])
     assert main([str(tmp_path / "missing.db"), "--scene", str(scene)]) == 2
+    bare = tmp_path / "bare"
+    (bare / "images").mkdir(parents=True)
+    (scene / "images" / "1.png").rename(bare / "images" / "1.png")  # a folder without poses/ and intrins/
+    assert main([str(db), "--scene", str(bare)]) == 2
+    assert "needs poses/ and intrins/" in capsys.readouterr().err
+    assert main([str(db), "--scene", str(tmp_path / "nowhere")]) == 2
+    assert "not a scene folder" in capsys.readouterr().err

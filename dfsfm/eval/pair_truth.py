@@ -190,7 +190,11 @@ def main(argv: list[str] | None = None) -> int:
         if not db.is_file():
             print(f"error: {db}: no COLMAP database", file=sys.stderr)
             return 2
-        rows = pair_truth(db, scene, a.max_error, a.tolerance)
+        try:
+            rows = pair_truth(db, scene, a.max_error, a.tolerance)
+        except ValueError as e:  # a scene folder without poses or intrinsics, or of another layout
+            print(f"error: {e}", file=sys.stderr)
+            return 2
         seps = {m: separation(rows, m) for m in MEASURES}
         report[str(run)] = {"scene": str(scene), "pairs": rows, "separation": seps}
         for m, s in seps.items():
