@@ -60,6 +60,9 @@ def test_registers_every_image_within_2_degrees(coarse_run, textured_scene):
     for stage in ("matching", "quantization", "mapping"):
         assert on_disk["stages"][stage]["seconds"] >= 0 and on_disk["stages"][stage]["peak_memory_mb"] > 0
     assert on_disk["ground_truth"]["max_rotation_error_deg"] < 2.0
+    # its verified pairs graded by the scene's poses: the strong ones are right
+    pairs = on_disk["ground_truth_verified_pairs"]
+    assert pairs["right"] >= 7 and pairs["wrong_inlier_share"] < 0.1
 
 
 def test_thresholds_follow_the_quantization(coarse_run, textured_scene, tmp_path):
@@ -247,7 +250,10 @@ def test_global_mapper_and_its_console_report(textured_scene, tmp_path, capsys):
     assert summary["ground_truth"]["max_rotation_error_deg"] < 3.0
     assert summary["thresholds_px"] == {"quantization_r": 8, "verification": 4.0, "mapping": None}
     print_summary(summary)
-    assert "thresholds=4/- px" in capsys.readouterr().out  # GLOMAP's own mapping thresholds
+    out = capsys.readouterr().out
+    assert "thresholds=4/- px" in out  # GLOMAP's own mapping thresholds
+    pairs = summary["ground_truth_verified_pairs"]  # the scene's poses grade the verified pairs
+    assert f"GT, pairs   {pairs['wrong']} of {pairs['right'] + pairs['wrong']} verified pairs wrong" in out
 
 
 def test_sift_baseline_in_the_same_pipeline(textured_scene, tmp_path):

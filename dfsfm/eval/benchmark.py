@@ -213,7 +213,7 @@ def unit_metrics(unit: EvalUnit, result: RunResult, auc_thresholds, gt_cache: di
                 out["uncertainty"] = uncertainty_checks(result.run_dir, unit.gt_poses, unit.intrinsics, depths)
     out["per_iteration"] = iters
     if result.status == "ok" and unit.intrinsics is not None and (result.run_dir / "database.db").is_file():
-        from .pair_truth import grade_pairs, pair_counts
+        from ..sfm.pair_grades import grade_pairs, pair_counts
 
         try:  # the run's verified pairs graded by the true poses: how many wrong ones passed verification
             out["verified_pairs"] = pair_counts(grade_pairs(result.run_dir / "database.db", unit.gt_poses,

@@ -35,6 +35,25 @@ def gt_comparison(model_dir: Path, scene_root: Path) -> dict | None:
     return out
 
 
+def gt_verified_pairs(db_path, scene_root: Path) -> dict | None:
+    """The database's verified pairs graded by a scene folder's poses and intrinsics
+    (`pair_grades.pair_counts`: right, wrong, the wrong ones' share of the inliers); None without
+    both, or without a database."""
+    from ..data.scene import SceneFormatError, read_scene
+    from .pair_grades import grade_pairs, pair_counts
+
+    if db_path is None or not Path(str(db_path)).is_file():
+        return None
+    try:
+        scene = read_scene(scene_root)
+    except SceneFormatError:
+        return None
+    if not (scene.has_poses and scene.has_intrinsics):
+        return None
+    return pair_counts(grade_pairs(db_path, {v.name: v.cam_from_world for v in scene.views},
+                                   {v.name: v.K for v in scene.views}, tolerance_px=None))
+
+
 def _gt_lines(gt: dict, label: str) -> list[str]:
     auc = "  ".join(f"@{k}°={v:.1f}" for k, v in gt["auc"].items())
     return [f"{label:<12}pose AUC {auc}",
@@ -134,6 +153,11 @@ def print_summary(summary: dict) -> None:
         lines += _gt_lines(summary["ground_truth_coarse"], "GT, coarse")
     if summary.get("ground_truth"):
         lines += _gt_lines(summary["ground_truth"], "vs GT" if not summary.get("refinement") else "GT, final")
+    pairs = summary.get("ground_truth_verified_pairs")
+    if pairs:
+        share = "" if pairs["wrong_inlier_share"] is None else f", {100 * pairs['wrong_inlier_share']:.0f} % of their inliers"
+        lines.append(f"{'GT, pairs':<12}{pairs['wrong']} of {pairs['right'] + pairs['wrong']} verified pairs wrong"
+                     f" by the scene's poses{share}")
     final = summary.get("final_model", "coarse")
     lines.append(f"output      {summary['output']}/{final} (COLMAP), {final}.ply, summary.json"
                  + (", report.html" if summary.get("report") else ""))

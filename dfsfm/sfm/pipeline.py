@@ -539,7 +539,7 @@ def _run_sfm(cfg: DictConfig, run_settings: RunSettings, out: Path, known_poses:
              engine) -> dict:
     from . import colmap
     from .refinement import FeatureMemo, RefinementError, RemoteRefiner, load_configured_refiner, run_refinement
-    from .console import gt_comparison
+    from .console import gt_comparison, gt_verified_pairs
 
     stages = StageLog()
     summary: dict = {"output": str(out), "engine": engine.describe()}
@@ -677,6 +677,9 @@ def _run_sfm(cfg: DictConfig, run_settings: RunSettings, out: Path, known_poses:
     gt = last.get("ground_truth") if last else summary.get("ground_truth_coarse")
     if gt is not None:
         summary["ground_truth"] = gt
+        pairs = gt_verified_pairs(db_path, scene_root)  # how many wrong pairs passed verification
+        if pairs is not None:
+            summary["ground_truth_verified_pairs"] = pairs
     _finish(cfg, out, summary, images, net, settings, memo)
     return summary
 
