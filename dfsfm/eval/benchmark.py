@@ -212,10 +212,15 @@ def unit_metrics(unit: EvalUnit, result: RunResult, auc_thresholds, gt_cache: di
 
                 out["uncertainty"] = uncertainty_checks(result.run_dir, unit.gt_poses, unit.intrinsics, depths)
     out["per_iteration"] = iters
-    if result.status == "ok" and unit.intrinsics is not None and (result.run_dir / "database.db").is_file():
+    # the run's verified pairs graded by the true poses: how many wrong ones passed verification (the
+    # run's own count where its inputs carried the truth; graded here for runs from before it did)
+    graded = (result.summary or {}).get("ground_truth_verified_pairs")
+    if graded is not None:
+        out["verified_pairs"] = graded
+    elif result.status == "ok" and unit.intrinsics is not None and (result.run_dir / "database.db").is_file():
         from ..sfm.pair_grades import grade_pairs, pair_counts
 
-        try:  # the run's verified pairs graded by the true poses: how many wrong ones passed verification
+        try:
             out["verified_pairs"] = pair_counts(grade_pairs(result.run_dir / "database.db", unit.gt_poses,
                                                             unit.intrinsics, tolerance_px=None))
         except Exception as e:  # noqa: BLE001 - a database this study cannot read: the metric is left out

@@ -16,7 +16,7 @@ the truth:
 
 For each measure the study counts the right pairs above the highest value of any wrong pair: what
 a threshold on it could keep without admitting one wrong pair. As a script, over finished runs
-(the run's `database.db`, or `--database`) and their scene folders:
+(a run folder's `database.db`, or a database file) and their scene folders:
 
     python -m dfsfm.eval.pair_truth RUN --scene SCENE [RUN --scene SCENE ...] [--tolerance 8] [--pairs]
 """
@@ -31,20 +31,9 @@ from pathlib import Path
 import numpy as np
 
 from ..sfm.pair_grades import closure, grade_pairs, pair_counts  # noqa: F401 - the study's measures
+from ..sfm.pair_grades import scene_pair_grades as pair_truth
 
 MEASURES = ("inliers", "inlier_ratio", "closure")
-
-
-def pair_truth(db_path: str | Path, scene_root: str | Path, max_error_px: float = 8.0,
-               tolerance_px: float = 8.0) -> list[dict]:
-    """`grade_pairs` against a scene folder's poses/ and intrins/."""
-    from ..data.scene import read_scene
-
-    scene = read_scene(scene_root)
-    if not (scene.has_poses and scene.has_intrinsics):
-        raise ValueError(f"{scene_root}: pair_truth needs poses/ and intrins/ for every image")
-    return grade_pairs(db_path, {v.name: v.cam_from_world for v in scene.views},
-                       {v.name: v.K for v in scene.views}, max_error_px, tolerance_px)
 
 
 def separation(rows: list[dict], measure: str) -> dict:

@@ -702,6 +702,8 @@ def verified_pair_geometry(rec: pycolmap.Reconstruction, db_path: str | Path):
     (cam1_from_cam0, unit baseline), the pair's inlier matches as normalised camera coordinates
     (N, 2) each (the model's cameras, distortion removed) and the pair's mean focal length (px).
     Pairs without inliers or without a baseline are left out."""
+    from .evidence import essential_matrix
+
     with pycolmap.Database.open(str(db_path)) as db:
         names = {im.image_id: im.name for im in db.read_all_images()}
         ids, geoms = db.read_two_view_geometries()
@@ -715,14 +717,12 @@ def verified_pair_geometry(rec: pycolmap.Reconstruction, db_path: str | Path):
                 continue
             ia, ib = rec.images[ra], rec.images[rb]
             rel = ib.cam_from_world() * ia.cam_from_world().inverse()
-            t = np.asarray(rel.translation, np.float64)
-            if np.linalg.norm(t) < 1e-12:
+            E = essential_matrix(rel.rotation.matrix(), rel.translation)
+            if E is None:
                 continue
             for i in (a, b):
                 if i not in keypoints:
                     keypoints[i] = np.asarray(db.read_keypoints(i), np.float64)[:, :2]
-            tx, ty, tz = t / np.linalg.norm(t)
-            E = np.array([[0, -tz, ty], [tz, 0, -tx], [-ty, tx, 0]]) @ np.asarray(rel.rotation.matrix(), np.float64)
             ca, cb = rec.cameras[ia.camera_id], rec.cameras[ib.camera_id]
             x0 = np.asarray(ca.cam_from_img(keypoints[a][m[:, 0]]), np.float64)
             x1 = np.asarray(cb.cam_from_img(keypoints[b][m[:, 1]]), np.float64)

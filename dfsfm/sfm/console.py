@@ -39,19 +39,14 @@ def gt_verified_pairs(db_path, scene_root: Path) -> dict | None:
     """The database's verified pairs graded by a scene folder's poses and intrinsics
     (`pair_grades.pair_counts`: right, wrong, the wrong ones' share of the inliers); None without
     both, or without a database."""
-    from ..data.scene import SceneFormatError, read_scene
-    from .pair_grades import grade_pairs, pair_counts
+    from .pair_grades import pair_counts, scene_pair_grades
 
     if db_path is None or not Path(str(db_path)).is_file():
         return None
     try:
-        scene = read_scene(scene_root)
-    except SceneFormatError:
+        return pair_counts(scene_pair_grades(db_path, scene_root, tolerance_px=None))
+    except ValueError:  # not a scene folder, or one without poses/ or intrins/ (SceneFormatError is one)
         return None
-    if not (scene.has_poses and scene.has_intrinsics):
-        return None
-    return pair_counts(grade_pairs(db_path, {v.name: v.cam_from_world for v in scene.views},
-                                   {v.name: v.K for v in scene.views}, tolerance_px=None))
 
 
 def _gt_lines(gt: dict, label: str) -> list[str]:

@@ -61,6 +61,17 @@ class CheckSettings:
                    int(get("min_observations_per_image", 100)), float(get("min_explained_inliers", 0.95)))
 
 
+def essential_matrix(R, t) -> np.ndarray | None:
+    """E = [t]x R of the relative pose (R, t) of camera 1 from camera 0 (x1^T E x0 = 0), with t
+    scaled to unit length; None without a baseline."""
+    t = np.asarray(t, np.float64)
+    norm = float(np.linalg.norm(t))
+    if norm < 1e-12:
+        return None
+    tx, ty, tz = t / norm
+    return np.array([[0, -tz, ty], [tz, 0, -tx], [-ty, tx, 0]]) @ np.asarray(R, np.float64)
+
+
 def sampson_px(E: np.ndarray, x1: np.ndarray, x2: np.ndarray, focal: float) -> np.ndarray:
     """Sampson distances of normalised correspondences `x1, x2 (N, 2)` to essential matrix `E`,
     in pixels of a camera of focal length `focal`."""

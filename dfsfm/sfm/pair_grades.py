@@ -12,17 +12,6 @@ from pathlib import Path
 import numpy as np
 
 
-def _essential(cam_from_world_a: np.ndarray, cam_from_world_b: np.ndarray) -> np.ndarray | None:
-    """E of b against a (x_b^T E x_a = 0, unit baseline) from 4x4 world-to-camera matrices; None
-    without a baseline."""
-    rel = cam_from_world_b @ np.linalg.inv(cam_from_world_a)
-    t = rel[:3, 3]
-    if np.linalg.norm(t) < 1e-12:
-        return None
-    tx, ty, tz = t / np.linalg.norm(t)
-    return np.array([[0, -tz, ty], [tz, 0, -tx], [-ty, tx, 0]]) @ rel[:3, :3]
-
-
 def _read_database(db_path: str | Path):
     """Image names, keypoints (dfsfm pixels), and every verified pair's inlier matches and raw
     match count, by image id."""
@@ -88,7 +77,7 @@ def grade_pairs(db_path: str | Path, poses: dict, intrinsics: dict, max_error_px
     name -> cam_from_world `Pose`) and K (`intrinsics`: name -> 3x3): names, `inliers`,
     `inlier_ratio`, `right` and `true_within` (the share of its inliers within `max_error_px` of
     the true epipolar geometry), and `closure` unless `tolerance_px` is None."""
-    from .evidence import sampson_px
+    from .evidence import essential_matrix, sampson_px
 
     names, keypoints, found = _read_database(db_path)
     found = {p: v for p, v in found.items()
@@ -98,7 +87,8 @@ def grade_pairs(db_path: str | Path, poses: dict, intrinsics: dict, max_error_px
     rows = []
     for (a, b), (m, raw) in found.items():
         Ka, Kb = (np.asarray(intrinsics[names[i]], np.float64) for i in (a, b))
-        E = _essential(poses[names[a]].matrix(), poses[names[b]].matrix())
+        rel = poses[names[b]].matrix() @ np.linalg.inv(poses[names[a]].matrix())
+        E = essential_matrix(rel[:3, :3], rel[:3, 3])
         if E is None:
             continue
         xa = (keypoints[a][m[:, 0]] - Ka[:2, 2]) / np.diag(Ka)[:2]
@@ -110,6 +100,19 @@ def grade_pairs(db_path: str | Path, poses: dict, intrinsics: dict, max_error_px
             row["closure"] = round(float(closed[a, b].mean()), 4)
         rows.append(row)
     return rows
+
+
+def scene_pair_grades(db_path: str | Path, scene_root: str | Path, max_error_px: float = 8.0,
+                      tolerance_px: float | None = 8.0) -> list[dict]:
+    """`grade_pairs` against a scene folder's poses/ and intrins/; a ValueError naming the folder
+    when it is not a scene folder or lacks either."""
+    from ..data.scene import read_scene
+
+    scene = read_scene(scene_root)
+    if not (scene.has_poses and scene.has_intrinsics):
+        raise ValueError(f"{scene_root}: grading the verified pairs needs poses/ and intrins/ for every image")
+    return grade_pairs(db_path, {v.name: v.cam_from_world for v in scene.views},
+                       {v.name: v.K for v in scene.views}, max_error_px, tolerance_px)
 
 
 def pair_counts(rows: list[dict]) -> dict:
