@@ -100,6 +100,7 @@ checks:                 # the final model against its evidence (sfm/evidence.py)
   min_explained_inliers: 0.95  # and the explained pairs hold at least this share of all their inlier matches: a wrong
                                # model can explain most pairs yet leave out strong ones (docs/hard-scenes.md)
   min_observations_per_image: 100  # fewer observations per registered image is too little evidence
+  min_image_points: 15      # a registered image resting on fewer of the model's points has a pose they do not fix
   focal_max_rel_sigma: 0.05 # a focal length whose standard deviation (final bundle adjustment) exceeds this fraction
                             # is not determined by the tracks (a long lens, little depth): poses may be wrong too
 

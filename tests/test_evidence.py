@@ -87,7 +87,28 @@ def test_a_model_of_few_observations_per_image_is_flagged(tmp_path):
     assert len(warnings) == 1 and "checks.min_observations_per_image=100" in warnings[0]
 
 
-@pytest.mark.parametrize("key,value", [("min_observations_per_image", 1.5), ("focal_max_rel_sigma", 0), ("pair_max_error_px", -1),
+def test_an_image_resting_on_few_points_is_flagged(tmp_path):
+    """One image of a right model left with 10 of its points (the global mapper places an image by
+    its pairs, whatever its tracks): flagged by name and count; with 15 or more, or the bar lowered,
+    not."""
+    rec, _ = _unknown_focal_model(tmp_path, fov_deg=60.0, orbit_radius=4.5, orbit_arc_deg=60.0)
+    iid = sorted(rec.reg_image_ids())[2]
+    image = rec.images[iid]
+    seen = [k for k, p in enumerate(image.points2D) if p.has_point3D()]
+    for k in seen[15:]:
+        rec.delete_observation(iid, k)
+    evidence, warnings = model_evidence(rec, None, CheckSettings(), intrinsics_known=True)
+    assert rec.images[iid].num_points3D == 15 and evidence["images_below_min_points"] == [] and warnings == []
+    for k in seen[10:15]:
+        rec.delete_observation(iid, k)
+    evidence, warnings = model_evidence(rec, None, CheckSettings(), intrinsics_known=True)
+    assert evidence["images_below_min_points"] == [{"image": image.name, "points": 10}]
+    assert len(warnings) == 1 and f"{image.name} (10)" in warnings[0] and "checks.min_image_points" in warnings[0]
+    _, lowered = model_evidence(rec, None, CheckSettings(min_image_points=10), intrinsics_known=True)
+    assert lowered == []
+
+
+@pytest.mark.parametrize("key,value", [("min_observations_per_image", 1.5), ("min_image_points", -1), ("focal_max_rel_sigma", 0), ("pair_max_error_px", -1),
                                        ("pair_min_explained", 1.5), ("min_explained_pairs", "all"),
                                        ("min_explained_inliers", -0.1)])
 def test_bad_check_options(key, value):

@@ -12,6 +12,11 @@ reported as a success (`summary.json` `evidence` and `warnings`, the console, th
 - **Observations per image.** A right model of the development scenes has 439 (temple_sparse) to
   6,074 (lund_door) observations per registered image, the embedded textured scene 512; the
   embedded texture-poor scene's model, whose focal is 17 % off, 44.
+- **Points per image.** An image of the model resting on fewer than 15 of its points is not
+  fixed by them. The incremental mapper registers an image on 30 2D-3D inliers or more; the global
+  mapper places every image of the pair graph, whatever its tracks. On the hard benchmark the
+  images below 15 are 8-127 deg off (shiny 1 and 5 points, ring seed 5 4 and 10, seed 7 10 and
+  13); right models of the development scenes have 216 or more.
 - **The focal length the tracks determine.** The covariance of the final bundle adjustment says
   how well the tracks fix each camera's focal length. A long lens (a focal of several times the
   image side) images nearly affinely: focal length and distance trade against each other and
@@ -40,6 +45,7 @@ class CheckSettings:
     min_explained_pairs: float = 0.7
     min_observations_per_image: int = 100
     min_explained_inliers: float = 0.95
+    min_image_points: int = 15
 
     @classmethod
     def from_config(cls, c) -> "CheckSettings":
@@ -54,11 +60,12 @@ class CheckSettings:
         for key, default in (("pair_min_explained", 0.5), ("min_explained_pairs", 0.7),
                              ("min_explained_inliers", 0.95)):
             require(get(key, default), f"checks.{key}", lambda v: 0 <= v <= 1, "a fraction in [0, 1]")
-        require(get("min_observations_per_image", 100), "checks.min_observations_per_image",
-                lambda v: isinstance(v, int) and v >= 0, "an integer >= 0")
+        for key, default in (("min_observations_per_image", 100), ("min_image_points", 15)):
+            require(get(key, default), f"checks.{key}", lambda v: isinstance(v, int) and v >= 0, "an integer >= 0")
         return cls(float(get("focal_max_rel_sigma", 0.05)), float(get("pair_max_error_px", 8.0)),
                    float(get("pair_min_explained", 0.5)), float(get("min_explained_pairs", 0.7)),
-                   int(get("min_observations_per_image", 100)), float(get("min_explained_inliers", 0.95)))
+                   int(get("min_observations_per_image", 100)), float(get("min_explained_inliers", 0.95)),
+                   int(get("min_image_points", 15)))
 
 
 def essential_matrix(R, t) -> np.ndarray | None:
@@ -140,6 +147,15 @@ def model_evidence(rec, db_path, settings: CheckSettings, intrinsics_known: bool
                         f"points over {registered} images; checks.min_observations_per_image="
                         f"{settings.min_observations_per_image}): too little evidence to fix each camera's pose and "
                         f"intrinsics reliably (a texture-poor scene?)")
+    weak = sorted((rec.images[i].num_points3D, rec.images[i].name) for i in rec.reg_image_ids()
+                  if rec.images[i].num_points3D < settings.min_image_points)
+    evidence["images_below_min_points"] = [{"image": n, "points": int(c)} for c, n in weak]
+    if weak:
+        named = ", ".join(f"{n} ({c})" for c, n in weak[:5]) + (f" and {len(weak) - 5} more" if len(weak) > 5 else "")
+        warnings.append(f"{len(weak)} registered image(s) rest on fewer than {settings.min_image_points} of the "
+                        f"model's points (checks.min_image_points): {named}; so few points do not fix a pose (the "
+                        f"global mapper places an image by its pairs alone), so these poses and the model's shape "
+                        f"around them may be wrong")
     if db_path is not None and Path(str(db_path)).is_file():
         pairs = verified_pair_agreement(rec, db_path, settings.pair_max_error_px, settings.pair_min_explained)
         evidence["verified_pairs"] = pairs
