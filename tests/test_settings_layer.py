@@ -119,6 +119,8 @@ def test_validate_config_builds_every_stage_s_settings_and_checks_nothing_itself
     ({"mapping.min_num_matches": -1}, "mapping.min_num_matches=-1 must be an integer >= 0"),
     ({"mapping.fallback_matcher": "orb"}, "mapping.fallback_matcher='orb' must be null or one of aliked_lightglue"),
     ({"mapping.min_attempts": 4}, "mapping.min_attempts=4 must be an integer from 1 to mapping.attempts=3"),
+    ({"mapping.retry_scales": "[0,2]"}, "mapping.retry_scales=[0, 2] must be null or a list of pyramid scales > 0"),
+    ({"mapping.retry_scales": 2}, "mapping.retry_scales=2 must be null or a list of pyramid scales > 0"),
     ({"refine.max_explained_drop": 0}, "refine.max_explained_drop=0 must be a share in"),
     ({"mapping.init_min_tri_angle": -4}, "mapping.init_min_tri_angle=-4 must be a number of degrees >= 0"),
     ({"demo.num_views": 1}, "demo.num_views=1: a scene needs at least 2 views"),

@@ -363,7 +363,7 @@ def test_a_second_matcher_where_xfeat_leaves_views_out(tmp_path):
     assert fallback["matcher"] == "aliked_lightglue" and fallback["kept"], fallback
     assert fallback["registered_before"] < 4 and fallback["replaced"]["matcher"] == "xfeat_star"
     assert summary["matcher"] == "aliked_lightglue" and summary["coarse"]["registered_images"] == 4
-    assert "fallback_matching" in summary["stages"] and not (tmp_path / "o" / "matcher_fallback").exists()
+    assert "fallback_matching" in summary["stages"] and not (tmp_path / "o" / "fallback_coarse").exists()
     gt = summary["ground_truth"]
     assert gt["median_rotation_error_deg"] < 3.0, gt
     with colmap.pycolmap.Database.open(str(tmp_path / "o" / "database.db")) as db:  # the kept matcher's
@@ -374,6 +374,50 @@ def test_a_second_matcher_where_xfeat_leaves_views_out(tmp_path):
         assert entry["kept"] == -1 and summary["ground_truth"] == summary["ground_truth_coarse"]
         coarse, refined = (read_model(tmp_path / "o" / d) for d in ("coarse", "refined"))
         assert len(refined.points3D) == len(coarse.points3D)
+
+
+def test_finer_matches_where_xfeat_leaves_views_out(tmp_path):
+    """mapping.retry_scales: the few-views scene's XFeat* model leaves views out, so the coarse stage
+    runs again with XFeat* at twice the image size; its model is kept by the rule (at least as many
+    images, and more of them or a larger share of the inliers explained), and then it is the run's,
+    database included."""
+    scene = generate(SyntheticConfig(out=str(tmp_path / "scene"), seed=0, num_views=4, width=640, height=480,
+                                     orbit_arc_deg=120.0, megadepth=False, ply=False), progress=False)
+    summary = run_sfm(sfm_config(images=str(scene), output=str(tmp_path / "o"), **{
+        "refine.iterations": 0, "mapping.fallback_matcher": "null", "mapping.retry_scales": "[1.0,2.0]"}),
+        progress=False)
+    retry = summary["scales_retry"]
+    assert retry["scales"] == [1.0, 2.0] and retry["registered_before"] < 4, retry
+    assert "retry_matching" in summary["stages"] and not (tmp_path / "o" / "retry_coarse").exists()
+    share, before = retry["explained_inlier_share"], retry["explained_inlier_share_before"]
+    rule = retry["registered"] >= retry["registered_before"] and share is not None and (
+        before is None or share > before or retry["registered"] > retry["registered_before"])
+    assert retry["kept"] == rule
+    if retry["kept"]:
+        assert summary["coarse"]["registered_images"] == retry["registered"]
+        assert retry["replaced"]["matcher"] == "xfeat_star" and summary["matcher"] == "xfeat_star"
+        with colmap.pycolmap.Database.open(str(tmp_path / "o" / "database.db")) as db:  # the retry's
+            assert db.num_keypoints() == summary["matches"]["mean_keypoints_per_image"] * 4
+    else:
+        assert summary["coarse"]["registered_images"] == retry["registered_before"]
+
+
+def test_no_retry_where_the_model_is_whole_and_explained(coarse_run, textured_scene):
+    """mapping.retry_scales leaves alone a model that registers every image and explains its
+    verified pairs (the development scenes' case), and a run already matching at those scales."""
+    from dfsfm.sfm.pipeline import _wants_scales_retry, validate_config
+
+    summary, out = coarse_run
+    cfg = sfm_config(images=str(textured_scene), **{"mapping.retry_scales": "[1.0,2.0]"})
+    rec = colmap.read_reconstruction(out / "coarse")
+    assert _wants_scales_retry(cfg, validate_config(cfg), [rec], out / "database.db", 8) is None
+    strict = sfm_config(images=str(textured_scene), **{"mapping.retry_scales": "[1.0,2.0]",
+                                                       "checks.min_explained_inliers": 1.0})
+    found = _wants_scales_retry(strict, validate_config(strict), [rec], out / "database.db", 9)  # one left out
+    assert found is not None and found["explained_inlier_share"] >= 0.99
+    same = sfm_config(images=str(textured_scene), **{"mapping.retry_scales": "[1.0,2.0]",
+                                                     "matcher.scales": "[1.0,2.0]"})
+    assert _wants_scales_retry(same, validate_config(same), [rec], out / "database.db", 9) is None
 
 
 def test_no_model_with_either_matcher_says_what_both_did(tmp_path):
@@ -390,4 +434,4 @@ def test_no_model_with_either_matcher_says_what_both_did(tmp_path):
     summary = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert "error" in summary and summary["matcher_fallback"]["matcher"] == "aliked_lightglue"
     assert not summary["matcher_fallback"]["kept"] and "no model" in summary["matcher_fallback"]["error"]
-    assert not (tmp_path / "o" / "matcher_fallback").exists()
+    assert not (tmp_path / "o" / "fallback_coarse").exists()

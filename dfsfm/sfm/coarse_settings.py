@@ -101,6 +101,7 @@ class MappingSettings:
     fallback_matcher: str | None = None  # conf/matcher/<name>.yaml: the coarse stage again where images are left out
     min_attempts: int = 1  # incremental: attempts made even when the first registers every image ...
     min_attempts_max_images: int = 100  # ... on collections of at most this many images
+    retry_scales: tuple[float, ...] | None = None  # XFeat*'s pyramid scales for a second coarse stage (None: off)
 
     @classmethod
     def from_config(cls, mapping) -> "MappingSettings":
@@ -124,8 +125,15 @@ class MappingSettings:
                 f"an integer from 1 to mapping.attempts={m.attempts}")
         cap = m.get("min_attempts_max_images", 100)
         require(cap, "mapping.min_attempts_max_images", lambda v: isinstance(v, int) and v >= 0, "an integer >= 0")
+        scales = m.get("retry_scales")
+        if scales is not None:
+            require(scales, "mapping.retry_scales",
+                    lambda v: not isinstance(v, (str, bytes)) and len(v) > 0
+                    and all(isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0 for x in v),
+                    "null or a list of pyramid scales > 0, e.g. [1.0,2.0]", number=False)
+            scales = tuple(float(x) for x in scales)
         return cls(str(m.mapper), m.max_error, m.min_num_matches, m.min_model_size, m.attempts, str(fallback),
-                   m.init_min_tri_angle, None if matcher is None else str(matcher), int(least), int(cap))
+                   m.init_min_tri_angle, None if matcher is None else str(matcher), int(least), int(cap), scales)
 
     def max_error_px(self, r: float) -> float:
         """The mapper's reprojection threshold for keypoints of quantization cell `r`."""

@@ -572,6 +572,12 @@ def _run_sfm(cfg: DictConfig, run_settings: RunSettings, out: Path, known_poses:
             ranked, db_path, turns = coarse_sfm(cfg, run_settings, images, out, stages, summary, progress, engine)
         except NoModelError as e:
             failure = e
+        first = None if failure is not None else _wants_scales_retry(cfg, run_settings, ranked, db_path,
+                                                                      len(images.names))
+        if first is not None:
+            found = _scales_retry(cfg, run_settings, images, out, stages, summary, progress, engine, ranked, first)
+            if found is not None:
+                ranked, db_path, turns = found
         if _wants_matcher_fallback(cfg, run_settings.mapping, ranked, len(images.names)):
             found = _matcher_fallback(cfg, run_settings, images, out, stages, summary, progress, engine, ranked)
             if found is not None:
@@ -884,12 +890,83 @@ def _matcher_fallback(cfg: DictConfig, settings: RunSettings, images: ImageSet, 
              before, len(images.names), name)
     alt = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
     alt.matcher = OmegaConf.load(MATCHER_CONFIGS / f"{name}.yaml")
-    alt.match_cache = str(cache_folder(cfg, out))  # the run's cache, keyed by matcher
-    sub = out / "matcher_fallback"
-    shutil.rmtree(sub, ignore_errors=True)
-    sub.mkdir(parents=True)
     record = {"matcher": name, "registered_before": before, "registered": 0, "explained_share": None,
               "explained_inlier_share": None, "kept": False}
+    found = _coarse_again(cfg, alt, settings, images, out, stages, summary, progress, engine, record, "fallback",
+                          lambda best, db: _replaces(best, db, checks, before))
+    summary["matcher_fallback"] = record
+    if record["kept"]:
+        log.info("mapping: %s's model registers %d images and explains %s: kept", name, record["registered"],
+                 _explained(record))
+        return found
+    log.info("mapping: %s's model (%d images) explains %s: not kept", name, record["registered"], _explained(record))
+    return None
+
+
+def _wants_scales_retry(cfg: DictConfig, settings: RunSettings, ranked, db_path, n_images: int) -> dict | None:
+    """`mapping.retry_scales` applies: XFeat* built a best model that leaves images out or explains
+    less than `checks.min_explained_inliers` of its verified pairs' inlier matches (a ring turned
+    in part). Returns that model's `verified_pair_agreement`, or None."""
+    from .evidence import verified_pair_agreement
+
+    mapping, checks = settings.mapping, settings.checks
+    if mapping.retry_scales is None or not ranked or mapping.mapper == "known_poses" \
+            or cfg.matcher.get("name") != "xfeat_star":
+        return None
+    if [float(x) for x in cfg.matcher.get("scales", [])] == list(mapping.retry_scales):
+        return None
+    found = verified_pair_agreement(ranked[0], db_path, checks.pair_max_error_px, checks.pair_min_explained)
+    share = found["explained_inlier_share"]
+    if ranked[0].num_reg_images() < n_images or (share is not None and share < checks.min_explained_inliers):
+        return found
+    return None
+
+
+def _scales_retry(cfg: DictConfig, settings: RunSettings, images: ImageSet, out: Path, stages: StageLog,
+                  summary: dict, progress: bool, engine, ranked, first: dict):
+    """The coarse stage again with XFeat* at `mapping.retry_scales` (finer matches of a faint texture:
+    on the low-textured rings 2x the image size registers every view). Its best model is kept when
+    it registers at least as many images as the first (`first`: that model's verified-pair
+    agreement) and explains a larger share of its verified pairs' inlier matches. Returns
+    `coarse_sfm`'s result for the kept models, their database moved to `<out>/database.db`, or None;
+    records the comparison in `summary["scales_retry"]`. Its stages are `retry_<stage>`."""
+    from .evidence import verified_pair_agreement
+
+    scales, checks = list(settings.mapping.retry_scales), settings.checks
+    before, share_before = ranked[0].num_reg_images(), first["explained_inlier_share"]
+    log.info("mapping: the best model registers %d of %d images and explains %s of its verified pairs' inliers; the "
+             "coarse stage again with XFeat* at scales %s (mapping.retry_scales)", before, len(images.names),
+             "none" if share_before is None else f"{100 * share_before:.0f} %", scales)
+    alt = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
+    alt.matcher.scales = scales
+    record = {"scales": scales, "registered_before": before, "explained_inlier_share_before": share_before,
+              "registered": 0, "explained_share": None, "explained_inlier_share": None, "kept": False}
+
+    def keep(best, db):
+        found = verified_pair_agreement(best, db, checks.pair_max_error_px, checks.pair_min_explained)
+        shares = {k: found[k] for k in ("explained_share", "explained_inlier_share")}
+        share = shares["explained_inlier_share"]
+        return shares, best.num_reg_images() >= before and share is not None and (
+            share_before is None or share > share_before or best.num_reg_images() > before)
+
+    found = _coarse_again(cfg, alt, settings, images, out, stages, summary, progress, engine, record, "retry", keep)
+    summary["scales_retry"] = record
+    log.info("mapping: XFeat* at scales %s: %d images, %s: %s", scales, record["registered"], _explained(record),
+             "kept" if record["kept"] else "not kept")
+    return found if record["kept"] else None
+
+
+def _coarse_again(cfg: DictConfig, alt: DictConfig, settings: RunSettings, images: ImageSet, out: Path,
+                  stages: StageLog, summary: dict, progress: bool, engine, record: dict, label: str, keep):
+    """`coarse_sfm` with the configuration `alt` in a folder of its own, its matches in the run's
+    cache (keyed by matcher). `keep(best, db) -> (shares, kept)` judges its best model; `record`
+    gets `registered`, the shares and `kept` (or `error`). Kept: the run's summary takes the new
+    stage's figures (the replaced ones under `record["replaced"]`), its database becomes the run's,
+    and `coarse_sfm`'s result is returned; otherwise None. Its stages are `<label>_<stage>`."""
+    alt.match_cache = str(cache_folder(cfg, out))
+    sub = out / f"{label}_coarse"
+    shutil.rmtree(sub, ignore_errors=True)
+    sub.mkdir(parents=True)
     sub_summary, sub_stages, found = {}, StageLog(), None
     try:
         try:
@@ -898,24 +975,18 @@ def _matcher_fallback(cfg: DictConfig, settings: RunSettings, images: ImageSet, 
             record["error"] = str(e)
         if found is not None:
             best = found[0][0]
-            shares, kept = _replaces(best, found[1], checks, before)
+            shares, kept = keep(best, found[1])
             record.update(registered=best.num_reg_images(), **shares, kept=kept)
-        stages.stages.update({f"fallback_{k}": v for k, v in sub_stages.stages.items()})
+        stages.stages.update({f"{label}_{k}": v for k, v in sub_stages.stages.items()})
         if record["kept"]:
             record["replaced"] = {k: summary[k] for k in ("matcher", "pairs", "matches", "verified_pairs",
                                                           "mapping_attempts", "mapping_fallback") if k in summary}
             summary.pop("error", None)
             summary.update({k: v for k, v in sub_summary.items() if k != "stages"})
             os.replace(sub / "database.db", out / "database.db")
-            found = (found[0], out / "database.db", found[2])
+            return found[0], out / "database.db", found[2]
     finally:
         shutil.rmtree(sub, ignore_errors=True)
-    summary["matcher_fallback"] = record
-    if record["kept"]:
-        log.info("mapping: %s's model registers %d images and explains %s: kept", name, record["registered"],
-                 _explained(record))
-        return found
-    log.info("mapping: %s's model (%d images) explains %s: not kept", name, record["registered"], _explained(record))
     return None
 
 
