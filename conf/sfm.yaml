@@ -91,11 +91,12 @@ mapping:
                         # again with this matcher (conf/matcher/); its model is kept when it registers more images and
                         # explains >= checks.min_explained_pairs of its verified pairs. XFeat*'s matches of views
                         # 40 deg apart are too imprecise to chain (docs/hard-scenes.md). null: off
-  retry_scales: null    # e.g. [1.0,2.0]: where the best coarse model leaves images out or explains less than
+  retry_scales: [1.0, 2.0]  # where XFeat*'s best coarse model leaves images out or explains less than
                         # checks.min_explained_inliers of its verified pairs' inliers, the coarse stage again with
                         # XFeat* at these pyramid scales (2.0: twice the image size); its model is kept when it
                         # registers at least as many images and explains a larger share. Low-textured rings: mean
-                        # AUC@3 19.3 -> 35.3 in a replay of measured runs (docs/hard-scenes.md). null: off
+                        # AUC@3 19.3 -> 35.3 (docs/hard-scenes.md); the development scenes do not trigger it. It
+                        # runs in a child process: a native crash there leaves the first model. null: off
   init_min_tri_angle: 4.0  # degrees; COLMAP's 16 finds no initial pair in small-baseline captures (5 views within 5 deg)
 
 checks:                 # the final model against its evidence (sfm/evidence.py): a failed check is a warning

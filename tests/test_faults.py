@@ -279,8 +279,9 @@ def test_a_failing_pair_is_left_out_not_the_run(scene, reference, tmp_path, monk
 
     monkeypatch.setattr(XFeatStarMatcher, "match_batch", match_batch)
     monkeypatch.setattr(pycolmap, "estimate_two_view_geometry", estimate)
-    # the pairs' faults alone: no second matcher for the image left out (mapping.fallback_matcher)
-    options = {"refine.iterations": 0, "mapping.fallback_matcher": "null"}
+    # the pairs' faults alone: no second coarse stage for the image left out (mapping.fallback_matcher,
+    # mapping.retry_scales)
+    options = {"refine.iterations": 0, "mapping.fallback_matcher": "null", "mapping.retry_scales": "null"}
     with caplog.at_level(logging.INFO, logger="dfsfm"):
         summary = run_sfm(config(scene, tmp_path / "o", **options), progress=False)
     assert caplog.text.count("failed, the pair is left out: RuntimeError: matcher fault") == 4

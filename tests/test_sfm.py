@@ -402,6 +402,23 @@ def test_finer_matches_where_xfeat_leaves_views_out(tmp_path):
         assert summary["coarse"]["registered_images"] == retry["registered_before"]
 
 
+def test_a_retry_that_crashes_leaves_the_first_model(tmp_path, monkeypatch):
+    """The retry's coarse stage runs in a child process: killed there (as pycolmap's solvers abort
+    on some matches of a texture-less ring), the run goes on with the first model and says why."""
+    from dfsfm.sfm.stages import KILL_AT_ENV
+
+    scene = generate(SyntheticConfig(out=str(tmp_path / "scene"), seed=0, num_views=4, width=640, height=480,
+                                     orbit_arc_deg=120.0, megadepth=False, ply=False), progress=False)
+    monkeypatch.setenv(KILL_AT_ENV, "coarse_child")
+    summary = run_sfm(sfm_config(images=str(scene), output=str(tmp_path / "o"), **{
+        "refine.iterations": 0, "mapping.fallback_matcher": "null", "mapping.retry_scales": "[1.0,2.0]"}),
+        progress=False)
+    retry = summary["scales_retry"]
+    assert not retry["kept"] and "exit code -9 and no result" in retry["error"], retry
+    assert summary["coarse"]["registered_images"] == retry["registered_before"] < 4
+    assert summary["matches"]["quantization_r"] == 8 and not (tmp_path / "o" / "retry_coarse").exists()
+
+
 def test_no_retry_where_the_model_is_whole_and_explained(coarse_run, textured_scene):
     """mapping.retry_scales leaves alone a model that registers every image and explains its
     verified pairs (the development scenes' case), and a run already matching at those scales."""

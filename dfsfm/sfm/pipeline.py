@@ -949,20 +949,79 @@ def _scales_retry(cfg: DictConfig, settings: RunSettings, images: ImageSet, out:
         return shares, best.num_reg_images() >= before and share is not None and (
             share_before is None or share > share_before or best.num_reg_images() > before)
 
-    found = _coarse_again(cfg, alt, settings, images, out, stages, summary, progress, engine, record, "retry", keep)
+    found = _coarse_again(cfg, alt, settings, images, out, stages, summary, progress, engine, record, "retry", keep,
+                          isolated=True)
     summary["scales_retry"] = record
     log.info("mapping: XFeat* at scales %s: %d images, %s: %s", scales, record["registered"], _explained(record),
              "kept" if record["kept"] else "not kept")
     return found if record["kept"] else None
 
 
+class ChildAbortedError(RuntimeError):
+    """A coarse stage run in a child process ended without a result (a native crash)."""
+
+
+def _coarse_child(queue, alt: dict, settings: RunSettings, images: ImageSet, sub: str, progress: bool) -> None:
+    """In a spawned process: `coarse_sfm` of the configuration `alt` in `sub`; its models go to
+    `sub/models/<k>`, what it says to `queue`."""
+    from . import colmap
+
+    fault_point("coarse_child")
+    summary, stages = {}, StageLog()
+    try:
+        ranked, db, turns = coarse_sfm(OmegaConf.create(alt), settings, images, Path(sub), stages, summary, progress)
+    except NoModelError as e:
+        queue.put({"error": str(e), "summary": summary, "stages": stages.stages})
+        return
+    for k, rec in enumerate(ranked):
+        colmap.replace_model(rec, Path(sub) / "models" / str(k))
+    queue.put({"models": len(ranked), "database": str(db), "turns": turns, "summary": summary,
+               "stages": stages.stages})
+
+
+def _coarse_sfm_isolated(alt: DictConfig, settings: RunSettings, images: ImageSet, sub: Path, stages: StageLog,
+                         summary: dict, progress: bool):
+    """`coarse_sfm` in a child process, so that a native crash (pycolmap's solvers abort on some
+    degenerate matches) ends that coarse stage, not the run: `ChildAbortedError` then. The same
+    result and errors as `coarse_sfm` otherwise."""
+    import multiprocessing
+    import queue as queues
+
+    from . import colmap
+
+    context = multiprocessing.get_context("spawn")
+    channel = context.Queue()
+    child = context.Process(target=_coarse_child, args=(channel, OmegaConf.to_container(alt, resolve=True), settings,
+                                                         images, str(sub), progress))
+    child.start()
+    said = None
+    while said is None:
+        try:
+            said = channel.get(timeout=1.0)
+        except queues.Empty:
+            if not child.is_alive():
+                break
+    child.join()
+    if said is None:
+        raise ChildAbortedError(f"the coarse stage's process ended with exit code {child.exitcode} and no result")
+    summary.update(said["summary"])
+    stages.stages.update(said["stages"])
+    if "error" in said:
+        raise NoModelError(said["error"])
+    ranked = [colmap.read_reconstruction(sub / "models" / str(k)) for k in range(said["models"])]
+    return ranked, Path(said["database"]), said["turns"]
+
+
 def _coarse_again(cfg: DictConfig, alt: DictConfig, settings: RunSettings, images: ImageSet, out: Path,
-                  stages: StageLog, summary: dict, progress: bool, engine, record: dict, label: str, keep):
+                  stages: StageLog, summary: dict, progress: bool, engine, record: dict, label: str, keep,
+                  isolated: bool = False):
     """`coarse_sfm` with the configuration `alt` in a folder of its own, its matches in the run's
     cache (keyed by matcher). `keep(best, db) -> (shares, kept)` judges its best model; `record`
     gets `registered`, the shares and `kept` (or `error`). Kept: the run's summary takes the new
     stage's figures (the replaced ones under `record["replaced"]`), its database becomes the run's,
-    and `coarse_sfm`'s result is returned; otherwise None. Its stages are `<label>_<stage>`."""
+    and `coarse_sfm`'s result is returned; otherwise None. Its stages are `<label>_<stage>`.
+    `isolated`: in a child process on this machine (`_coarse_sfm_isolated`), where a native crash
+    ends only this stage (`record["error"]` says so)."""
     alt.match_cache = str(cache_folder(cfg, out))
     sub = out / f"{label}_coarse"
     shutil.rmtree(sub, ignore_errors=True)
@@ -970,9 +1029,15 @@ def _coarse_again(cfg: DictConfig, alt: DictConfig, settings: RunSettings, image
     sub_summary, sub_stages, found = {}, StageLog(), None
     try:
         try:
-            found = coarse_sfm(alt, settings, images, sub, sub_stages, sub_summary, progress, engine)
+            if isolated:
+                found = _coarse_sfm_isolated(alt, settings, images, sub, sub_stages, sub_summary, progress)
+            else:
+                found = coarse_sfm(alt, settings, images, sub, sub_stages, sub_summary, progress, engine)
         except NoModelError as e:
             record["error"] = str(e)
+        except ChildAbortedError as e:
+            record["error"] = str(e)
+            log.warning("mapping: %s; the first coarse model stays", e)
         if found is not None:
             best = found[0][0]
             shares, kept = keep(best, found[1])

@@ -39,7 +39,8 @@ def fault_point(point: str) -> None:
     """Fault injection for the crash tests: with ``DFSFM_KILL_AT=<point>`` in the environment the
     process kills itself with SIGKILL here, as a crash, an OOM kill or a power cut would stop it
     (no cleanup, no flush). Points: a stage's name at its start (`StageLog.stage`, e.g. `mapping`,
-    `refine_iter1`) and `matched:<n>` once n pairs of the matching stage are on disk."""
+    `refine_iter1`), `matched:<n>` once n pairs of the matching stage are on disk, and `coarse_child`
+    at the start of a coarse stage run in a child process (`mapping.retry_scales`)."""
     if os.environ.get(KILL_AT_ENV) == point:
         import signal
 
