@@ -154,7 +154,7 @@ def model_evidence(rec, db_path, settings: CheckSettings, intrinsics_known: bool
         named = ", ".join(f"{n} ({c})" for c, n in weak[:5]) + (f" and {len(weak) - 5} more" if len(weak) > 5 else "")
         warnings.append(f"{len(weak)} registered image(s) rest on fewer than {settings.min_image_points} of the "
                         f"model's points (checks.min_image_points): {named}; so few points do not fix a pose (the "
-                        f"global mapper places an image by its pairs alone), so these poses and the model's shape "
+                        f"global mapper places an image by its pairs alone): these poses and the model's shape "
                         f"around them may be wrong")
     if db_path is not None and Path(str(db_path)).is_file():
         pairs = verified_pair_agreement(rec, db_path, settings.pair_max_error_px, settings.pair_min_explained)

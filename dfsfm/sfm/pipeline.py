@@ -845,13 +845,19 @@ def _replaces(model, db_path: Path, checks, registered_before: int) -> tuple[dic
     `checks.min_explained_inliers` are wrong in part (a few views 10-100 deg off) and the
     incremental models they would give way to leave half the views out; the final model's check
     flags them (`evidence.model_evidence`)."""
-    from .evidence import verified_pair_agreement
-
-    found = verified_pair_agreement(model, db_path, checks.pair_max_error_px, checks.pair_min_explained)
-    shares = {k: found[k] for k in ("explained_share", "explained_inlier_share")}
+    shares = _pair_shares(model, db_path, checks)
     share = shares["explained_share"]
     return shares, model.num_reg_images() > registered_before and share is not None and \
         share >= checks.min_explained_pairs
+
+
+def _pair_shares(model, db_path: Path, checks) -> dict:
+    """`{"explained_share", "explained_inlier_share"}` of `model`'s verified pairs by the final
+    check's test (`verified_pair_agreement`; None without such pairs)."""
+    from .evidence import verified_pair_agreement
+
+    found = verified_pair_agreement(model, db_path, checks.pair_max_error_px, checks.pair_min_explained)
+    return {k: found[k] for k in ("explained_share", "explained_inlier_share")}
 
 
 def _explained(record: dict) -> str:
@@ -927,11 +933,10 @@ def _scales_retry(cfg: DictConfig, settings: RunSettings, images: ImageSet, out:
     """The coarse stage again with XFeat* at `mapping.retry_scales` (finer matches of a faint texture:
     on the low-textured rings 2x the image size registers every view). Its best model is kept when
     it registers at least as many images as the first (`first`: that model's verified-pair
-    agreement) and explains a larger share of its verified pairs' inlier matches. Returns
+    agreement) and either registers more or explains a larger share of its verified pairs' inlier
+    matches. Returns
     `coarse_sfm`'s result for the kept models, their database moved to `<out>/database.db`, or None;
     records the comparison in `summary["scales_retry"]`. Its stages are `retry_<stage>`."""
-    from .evidence import verified_pair_agreement
-
     scales, checks = list(settings.mapping.retry_scales), settings.checks
     before, share_before = ranked[0].num_reg_images(), first["explained_inlier_share"]
     log.info("mapping: the best model registers %d of %d images and explains %s of its verified pairs' inliers; the "
@@ -943,8 +948,7 @@ def _scales_retry(cfg: DictConfig, settings: RunSettings, images: ImageSet, out:
               "registered": 0, "explained_share": None, "explained_inlier_share": None, "kept": False}
 
     def keep(best, db):
-        found = verified_pair_agreement(best, db, checks.pair_max_error_px, checks.pair_min_explained)
-        shares = {k: found[k] for k in ("explained_share", "explained_inlier_share")}
+        shares = _pair_shares(best, db, checks)
         share = shares["explained_inlier_share"]
         return shares, best.num_reg_images() >= before and share is not None and (
             share_before is None or share > share_before or best.num_reg_images() > before)
