@@ -165,3 +165,42 @@ def test_the_global_mapper_is_kept_when_it_registers_more_and_agrees_with_the_pa
     assert _global_fallback(strict, validate_config(strict), db, images, tmp_path / "models2", {}, [], True,
                             summary) == {}
     assert not summary["mapping_fallback"]["kept"] and summary["mapping_fallback"]["global_registered"] == len(truth)
+
+
+# 27 quantized matches (the 8 px grid) of two views of a texture-less ring at twice the image size,
+# (x0, y0, x1, y1): many on one grid row in both views, so some RANSAC samples of six are exactly
+# degenerate, where pycolmap's shared-focal solver crashed the process (seed 0 among them)
+GRID_MATCHES = [[400, 96, 80, 96], [416, 96, 208, 96], [200, 104, 336, 104], [208, 104, 368, 104],
+                [256, 104, 408, 112], [264, 104, 416, 104], [272, 104, 424, 104], [160, 112, 312, 112],
+                [168, 112, 320, 112], [216, 112, 384, 112], [264, 112, 416, 112], [296, 112, 232, 120],
+                [424, 112, 216, 120], [160, 120, 312, 120], [144, 136, 256, 136], [120, 144, 600, 176],
+                [128, 144, 608, 176], [336, 168, 272, 168], [24, 184, 80, 80], [352, 184, 296, 184],
+                [320, 200, 256, 224], [312, 208, 248, 232], [296, 216, 240, 248], [328, 216, 280, 208],
+                [336, 224, 296, 216], [136, 272, 568, 344], [424, 320, 208, 264]]
+
+_VERIFY_GRID = """
+import sys
+import numpy as np
+from dfsfm.geometry import Camera
+from dfsfm.sfm.colmap import verify_matches, write_database
+xy = np.array({matches}, float)
+cam = Camera("SIMPLE_RADIAL", 640, 480, np.array([768.0, 319.5, 239.5, 0.0]))
+m = np.stack([np.arange(len(xy)), np.arange(len(xy))], 1)
+for seed in range(10):
+    db = sys.argv[1] + f"/{{seed}}.db"
+    write_database(db, {{1: (cam, False)}}, [(1, "a.png", 1), (2, "b.png", 1)], {{1: xy[:, :2], 2: xy[:, 2:]}},
+                   {{(1, 2): m}})
+    assert verify_matches(db, [("a.png", "b.png")], 4.0, min_num_inliers=15, seed=seed) == []
+print("verified")
+"""
+
+
+def test_verification_survives_degenerate_grid_samples(tmp_path):
+    """Verification of quantized matches, in a child process: a native crash shows as its exit code."""
+    import subprocess
+    import sys
+
+    script = _VERIFY_GRID.format(matches=GRID_MATCHES)
+    done = subprocess.run([sys.executable, "-c", script, str(tmp_path)], capture_output=True, text=True)
+    assert done.returncode == 0, (done.returncode, done.stderr[-2000:])
+    assert done.stdout.strip() == "verified"

@@ -201,7 +201,8 @@ def verify_matches(db_path: str | Path, pairs: list[tuple[str, str]], ransac_max
     with pycolmap.Database.open(str(db_path)) as db:
         images = {im.name: im for im in db.read_all_images()}
         cameras = {im.image_id: db.read_camera(im.camera_id) for im in images.values()}
-        points = {im.image_id: np.asarray(db.read_keypoints(im.image_id), np.float64)[:, :2]
+        points = {im.image_id: solver_points(np.asarray(db.read_keypoints(im.image_id), np.float64)[:, :2],
+                                             im.image_id)
                   for im in images.values()}
         if not shared_focal:  # the second image of a pair through a copy of its camera with another id
             offset = max(c.camera_id for c in cameras.values()) + 1
@@ -230,6 +231,24 @@ def verify_matches(db_path: str | Path, pairs: list[tuple[str, str]], ransac_max
             else:
                 db.write_two_view_geometry(i, j, geometry)
     return failed
+
+
+SOLVER_NUDGE_PX = 1e-3
+
+
+def solver_points(xy: np.ndarray, image_id: int) -> np.ndarray:
+    """An image's keypoints as the two-view solvers get them: each moved by at most
+    `SOLVER_NUDGE_PX` (a thousandth of a pixel, seeded by the image id, so a rerun is the same).
+
+    Quantized matches sit on a grid, many of them on one grid row or column in both views, so a
+    RANSAC sample of six can be exactly degenerate. pycolmap's shared-focal solver
+    (`poselib::relpose_6pt_shared_focal`, run on pairs of one camera of unknown focal length) then
+    solves a singular system and writes past its buffers: a segmentation fault that takes the
+    process down (about 1 in 20 RANSAC runs on a texture-less ring's matches at 2x, none once
+    nudged). A thousandth of a pixel is far below any threshold the verification uses; the
+    database keeps the exact keypoints."""
+    rng = np.random.default_rng(int(image_id))
+    return xy + rng.uniform(-SOLVER_NUDGE_PX, SOLVER_NUDGE_PX, xy.shape)
 
 
 def _camera_copy(camera: pycolmap.Camera, camera_id: int) -> pycolmap.Camera:
