@@ -125,6 +125,10 @@ refine:                 # iterative refinement: multi-view track refinement + bu
   max_explained_drop: 0.1  # an iteration after which the model explains this share of its verified pairs fewer
                           # (and one at least; checks.pair_*: the final check's test) is undone and refinement
                           # stops: thin models (few points, wide baselines) can slide off their pairs. 1: off
+  ba_loss_scale: 0.5     # px: scale of the Cauchy loss in the iterations' bundle adjustments. Refined tracks lie a few
+                        # tenths of a pixel off, and COLMAP's 1 px lets their 1-3 px tail pull the poses: development
+                        # scenes' mean AUC@1/3/5 58.8/85.7/91.3 -> 60.5/86.4/91.7, hard benchmark (8 scenes)
+                        # 33.0/56.9/66.9 -> 42.1/62.7/71.6 (docs/hard-scenes.md)
   ba_max_iterations: 100
   ba_function_tolerance: 1.0e-6  # BA stops when an iteration lowers the cost by less than this fraction (0: COLMAP's, all ba_max_iterations)
   max_edge: 1024        # refiner features at most this many pixels on the longest side (0: full size)

@@ -397,6 +397,7 @@ def test_known_poses_mode_keeps_poses_fixed(scene, random_ckpt, tmp_path):
     ({"refine.ckpt": "/nonexistent/refiner.pt"}, "refine.ckpt=/nonexistent/refiner.pt: no such checkpoint"),
     ({"refine.precision": "half"}, "refine.precision='half'"),
     ({"refine.max_sigma_ratio": 0.5}, "refine.max_sigma_ratio=0.5"),
+    ({"refine.ba_loss_scale": 0}, "refine.ba_loss_scale=0"),
 ])
 def test_bad_refine_options(scene, tmp_path, override, message):
     with pytest.raises(SfMError, match=message.replace(".", r"\.")):
@@ -530,6 +531,18 @@ def test_uncertain_observations_are_those_far_above_the_median_sigma():
     assert mask.tolist() == [False, False, False, False, False, True, False, True, False]
     mask, threshold = uncertain_mask(sigma ** 2, reference, ratio=2.0, floor_px=6.0)
     assert threshold == 6.0 and mask.tolist() == [False] * 7 + [True, False]  # the floor wins
+
+
+def test_the_bundle_adjustments_take_the_loss_scale(scene, coarse, tmp_path):
+    """refine.ba_loss_scale reaches every bundle adjustment of the iterations: the same coarse model
+    adjusted (no refiner) under a Cauchy loss of 1 px and of 0.25 px ends with other cameras."""
+    cams = {}
+    for scale in (1.0, 0.25):
+        refine_existing(scene, coarse, tmp_path / str(scale), **{"refine.iterations": 1, "refine.refiner": "none",
+                                                                 "refine.ba_loss_scale": scale})
+        rec = colmap.read_reconstruction(tmp_path / str(scale) / "refined")
+        cams[scale] = np.array([rec.cameras[c].params for c in sorted(rec.cameras)])
+    assert np.abs(cams[1.0] - cams[0.25]).max() > 1e-3
 
 
 def test_refinement_drops_what_the_refiner_cannot_place(scene, coarse, tmp_path):

@@ -659,6 +659,7 @@ class RefineSettings:
     transformer: bool = True  # false: correlate the backbone features directly (ablation)
     search: int | None = None  # the reference-location search width w (None: the checkpoint's)
     max_explained_drop: float = 0.1  # an iteration explaining this share fewer verified pairs is undone (1: off)
+    ba_loss_scale: float = 0.5  # px: the Cauchy loss's scale in the iterations' bundle adjustments
 
     @classmethod
     def from_config(cls, r) -> "RefineSettings":
@@ -684,6 +685,8 @@ class RefineSettings:
                 "true or false", number=False)
         require(r.get("max_explained_drop", 0.1), "refine.max_explained_drop",
                 lambda v: isinstance(v, (int, float)) and 0 < v <= 1, "a share in (0, 1] (1: off)")
+        require(r.get("ba_loss_scale", 0.5), "refine.ba_loss_scale",
+                lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0, "a number > 0 (pixels)")
         return cls(int(r.iterations), refiner_kind(r.refiner), int(r.max_views), str(r.reference), int(r.ba_ta_rounds),
                    bool(r.topology), float(r.max_error), float(r.min_tri_angle), int(r.ba_max_iterations),
                    resolve_device(str(r.device)), int(r.max_edge), int(r.chunk_observations), int(r.batch_tracks),
@@ -692,7 +695,7 @@ class RefineSettings:
                    None if r.get("ckpt") is None else str(r.ckpt),
                    int((r.get("ncc") or {}).get("template", 15)), int((r.get("ncc") or {}).get("radius", 7)),
                    bool(r.get("transformer", True)), None if r.get("search") is None else int(r.search),
-                   float(r.get("max_explained_drop", 0.1)))
+                   float(r.get("max_explained_drop", 0.1)), float(r.get("ba_loss_scale", 0.5)))
 
 
 def load_configured_refiner(settings: RefineSettings):
@@ -780,7 +783,7 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
         observations = int(rec.compute_num_observations())
         with timed("bundle_adjustment"), PeakMemory(0.05, kernel_peak=True) as memory:
             colmap.bundle_adjust(rec, refine_poses=not fix_poses, refine_intrinsics=not fix_intrinsics,
-                                 max_iterations=settings.ba_max_iterations,
+                                 loss_scale=settings.ba_loss_scale, max_iterations=settings.ba_max_iterations,
                                  function_tolerance=settings.ba_function_tolerance, num_threads=num_threads,
                                  refine_distortion=refine_distortion, refine_principal_point=free_pp[0])
         if observations:
