@@ -210,8 +210,9 @@ def test_cli_errors_exit_nonzero(tmp_path):
 def test_multirun_two_values(tiny, tmp_path):
     base, _, _ = tiny
     scene = base / "scenes" / "textured"
-    # XFeat* alone (no second matcher where r = 4 leaves a view out): the sweep's own matches
+    # XFeat* alone at the sweep's r (no second matcher or scales retry where r = 4 leaves a view out)
     res = run_cli("-m", "quantization.r=8,4", "refine.iterations=0", "mapping.fallback_matcher=null",
+                  "mapping.retry_scales=null",
                   "dataset=scene_folder",
                   f"dataset.root={scene}", f"benchmark.runs_dir={tmp_path}/runs", f"output={tmp_path}/out",
                   "benchmark.plots=false")

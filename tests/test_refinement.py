@@ -334,7 +334,8 @@ def test_refinement_holds_the_distortion_it_is_told_to(scene, coarse, random_ckp
 @pytest.mark.parametrize("ablation", [{"refine.refiner": False}, {"refine.topology": False, "refine.search": 1,
                                                                     "refine.max_views": 2,
                                                                     "refine.reference": "random"},
-                                      {"refine.transformer": False, "refine.precision": "bfloat16"},
+                                      {"refine.transformer": False, "refine.precision": "bfloat16",
+                                       "refine.max_edge": 160},  # bfloat16 is emulated (slow) on most CPUs
                                       {"refine.refiner": "ncc", "refine.feature_memory_mb": 0},
                                       {"refine.refiner": "ncc", "refine.feature_memory_mb": 0,
                                        "refine.feature_store": False}])
