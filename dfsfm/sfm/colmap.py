@@ -244,7 +244,7 @@ def solver_points(xy: np.ndarray, image_id: int) -> np.ndarray:
     RANSAC sample of six can be exactly degenerate. pycolmap's shared-focal solver
     (`poselib::relpose_6pt_shared_focal`, run on pairs of one camera of unknown focal length) then
     solves a singular system and writes past its buffers: a segmentation fault that takes the
-    process down (about 1 in 20 RANSAC runs on a texture-less ring's matches at 2x, none once
+    process down (33 of 400 RANSAC seeds on one pair of a texture-less ring's matches at 2x, none once
     nudged). A thousandth of a pixel is far below any threshold the verification uses; the
     database keeps the exact keypoints."""
     rng = np.random.default_rng(int(image_id))

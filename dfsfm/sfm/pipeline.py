@@ -912,16 +912,14 @@ def _matcher_fallback(cfg: DictConfig, settings: RunSettings, images: ImageSet, 
 def _wants_scales_retry(cfg: DictConfig, settings: RunSettings, ranked, db_path, n_images: int) -> dict | None:
     """`mapping.retry_scales` applies: XFeat* built a best model that leaves images out or explains
     less than `checks.min_explained_inliers` of its verified pairs' inlier matches (a ring turned
-    in part). Returns that model's `verified_pair_agreement`, or None."""
-    from .evidence import verified_pair_agreement
-
+    in part). Returns that model's explained shares (`_pair_shares`), or None."""
     mapping, checks = settings.mapping, settings.checks
     if mapping.retry_scales is None or not ranked or mapping.mapper == "known_poses" \
             or cfg.matcher.get("name") != "xfeat_star":
         return None
     if [float(x) for x in cfg.matcher.get("scales", [])] == list(mapping.retry_scales):
         return None
-    found = verified_pair_agreement(ranked[0], db_path, checks.pair_max_error_px, checks.pair_min_explained)
+    found = _pair_shares(ranked[0], db_path, checks)
     share = found["explained_inlier_share"]
     if ranked[0].num_reg_images() < n_images or (share is not None and share < checks.min_explained_inliers):
         return found
@@ -932,9 +930,8 @@ def _scales_retry(cfg: DictConfig, settings: RunSettings, images: ImageSet, out:
                   summary: dict, progress: bool, engine, ranked, first: dict):
     """The coarse stage again with XFeat* at `mapping.retry_scales` (finer matches of a faint texture:
     on the low-textured rings 2x the image size registers every view). Its best model is kept when
-    it registers at least as many images as the first (`first`: that model's verified-pair
-    agreement) and either registers more or explains a larger share of its verified pairs' inlier
-    matches. Returns
+    it registers at least as many images as the first (`first`: that model's `_pair_shares`) and
+    either registers more or explains a larger share of its verified pairs' inlier matches. Returns
     `coarse_sfm`'s result for the kept models, their database moved to `<out>/database.db`, or None;
     records the comparison in `summary["scales_retry"]`. Its stages are `retry_<stage>`."""
     scales, checks = list(settings.mapping.retry_scales), settings.checks
