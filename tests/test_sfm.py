@@ -346,7 +346,7 @@ def test_a_model_wrong_in_one_camera_leaves_strong_pairs_unexplained(coarse_run)
     assert "checks.min_explained_pairs" not in warnings[0] and "of their inlier matches" in warnings[0]
     # a fallback's model (mapping.fallback, mapping.fallback_matcher) is kept by its pairs: the
     # final check flags it; the shares go into the fallback's record
-    shares, kept = _replaces(flagged[0], out / "database.db", settings, registered_before=0)
+    shares, kept = _replaces(flagged[0], out / "database.db", settings, before=(0, 0))
     assert kept and shares["explained_inlier_share"] < settings.min_explained_inliers
 
 
@@ -390,8 +390,9 @@ def test_finer_matches_where_xfeat_leaves_views_out(tmp_path):
     assert retry["scales"] == [1.0, 2.0] and retry["registered_before"] < 4, retry
     assert "retry_matching" in summary["stages"] and not (tmp_path / "o" / "retry_coarse").exists()
     share, before = retry["explained_inlier_share"], retry["explained_inlier_share_before"]
-    rule = retry["registered"] >= retry["registered_before"] and share is not None and (
-        before is None or share > before or retry["registered"] > retry["registered_before"])
+    first = (retry["supported_before"], retry["registered_before"])  # images on enough points, then all
+    then = (retry["supported"], retry["registered"])
+    rule = then >= first and share is not None and (before is None or share > before or then > first)
     assert retry["kept"] == rule
     if retry["kept"]:
         assert summary["coarse"]["registered_images"] == retry["registered"]

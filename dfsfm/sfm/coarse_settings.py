@@ -102,6 +102,7 @@ class MappingSettings:
     min_attempts: int = 1  # incremental: attempts made even when the first registers every image ...
     min_attempts_max_images: int = 100  # ... on collections of at most this many images
     retry_scales: tuple[float, ...] | None = None  # XFeat*'s pyramid scales for a second coarse stage (None: off)
+    complete_min_num_inliers: int | None = None  # incremental: images left out registered on this many (None: off)
 
     @classmethod
     def from_config(cls, mapping) -> "MappingSettings":
@@ -132,8 +133,14 @@ class MappingSettings:
                     and all(isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0 for x in v),
                     "null or a list of pyramid scales > 0, e.g. [1.0,2.0]", number=False)
             scales = tuple(float(x) for x in scales)
+        complete = m.get("complete_min_num_inliers")
+        if complete is not None:
+            require(complete, "mapping.complete_min_num_inliers",
+                    lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 6,
+                    "null or an integer >= 6 (2D-3D inliers; a pose has six degrees of freedom)")
         return cls(str(m.mapper), m.max_error, m.min_num_matches, m.min_model_size, m.attempts, str(fallback),
-                   m.init_min_tri_angle, None if matcher is None else str(matcher), int(least), int(cap), scales)
+                   m.init_min_tri_angle, None if matcher is None else str(matcher), int(least), int(cap), scales,
+                   None if complete is None else int(complete))
 
     def max_error_px(self, r: float) -> float:
         """The mapper's reprojection threshold for keypoints of quantization cell `r`."""

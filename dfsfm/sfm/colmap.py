@@ -357,9 +357,11 @@ def _verified_pairs(db) -> tuple[dict[int, str], list[tuple[int, int, int]]]:
 def incremental_options(max_error: float, min_num_matches: int, refine_intrinsics: bool,
                         num_threads: int, seed: int, min_model_size: int = 3,
                         init_min_tri_angle: float | None = None,
-                        refine_distortion: bool = True) -> pycolmap.IncrementalPipelineOptions:
+                        refine_distortion: bool = True,
+                        abs_pose_min_num_inliers: int | None = None) -> pycolmap.IncrementalPipelineOptions:
     """COLMAP's incremental mapper with the reprojection thresholds tied to `max_error` pixels;
-    `refine_distortion=False` holds the cameras' radial distortion at its database value."""
+    `refine_distortion=False` holds the cameras' radial distortion at its database value;
+    `abs_pose_min_num_inliers`: the 2D-3D inliers that register an image (None: COLMAP's 30)."""
     o = pycolmap.IncrementalPipelineOptions()
     o.min_num_matches = int(min_num_matches)
     o.min_model_size = int(min_model_size)
@@ -373,6 +375,8 @@ def incremental_options(max_error: float, min_num_matches: int, refine_intrinsic
     o.triangulation.merge_max_reproj_error = float(max_error)
     if init_min_tri_angle is not None:
         o.mapper.init_min_tri_angle = float(init_min_tri_angle)
+    if abs_pose_min_num_inliers is not None:
+        o.mapper.abs_pose_min_num_inliers = int(abs_pose_min_num_inliers)
     o.ba_refine_focal_length = refine_intrinsics
     o.ba_refine_extra_params = refine_intrinsics and refine_distortion
     o.ba_refine_principal_point = False
@@ -383,8 +387,10 @@ def incremental_options(max_error: float, min_num_matches: int, refine_intrinsic
 
 def map_incremental(db_path: str | Path, image_dir: str | Path, out_dir: str | Path,
                     options: pycolmap.IncrementalPipelineOptions, num_images: int,
-                    progress: bool = True) -> dict[int, pycolmap.Reconstruction]:
-    """pycolmap.incremental_mapping with a progress bar over registered images."""
+                    progress: bool = True, input_path: str | Path | None = None) -> dict[int, pycolmap.Reconstruction]:
+    """pycolmap.incremental_mapping with a progress bar over registered images; `input_path`: a
+    model on disk that the mapper continues (registering the images it lacks) instead of starting
+    from an initial pair."""
     from tqdm import tqdm
 
     out_dir = Path(out_dir)
@@ -397,6 +403,7 @@ def map_incremental(db_path: str | Path, image_dir: str | Path, out_dir: str | P
             bar.update(1)
 
         return pycolmap.incremental_mapping(str(db_path), str(image_dir), str(out_dir), options=options,
+                                            input_path="" if input_path is None else str(input_path),
                                             initial_image_pair_callback=initial,
                                             next_image_callback=next_image)
 

@@ -403,20 +403,23 @@ def coarse_sfm(cfg: DictConfig, settings: RunSettings, images: ImageSet, out: Pa
                 # a model that leaves images out is retried with other seeds (initial pair and
                 # RANSAC choices differ); the attempt whose largest model ranks best is kept
                 def rank(found):  # of an attempt: its best model's
-                    return min(map(_model_rank, found.values()))
+                    return min(_model_rank(m, min_points) for m in found.values())
 
-                models, attempts = {}, 0
+                models, attempts, min_points = {}, 0, settings.checks.min_image_points
                 # a model of every image is built again as well on small collections: with the focal length
                 # free an initial pair can start a depth-reversed model that explains every verified pair's
                 # epipolar geometry; it triangulates fewer of the matches, and the rank prefers more points
                 least = mapping.min_attempts if len(images.names) <= mapping.min_attempts_max_images else 1
-                for attempts in range(1, mapping.attempts + 1):
-                    opts = colmap.incremental_options(
+                def options(attempt: int, min_inliers: int | None = None):
+                    return colmap.incremental_options(
                         mapping_px, mapping.min_num_matches,
                         refine_intrinsics=not camera.known_intrinsics, num_threads=cfg.num_threads,
-                        seed=int(cfg.seed) + attempts - 1, min_model_size=mapping.min_model_size,
+                        seed=int(cfg.seed) + attempt - 1, min_model_size=mapping.min_model_size,
                         init_min_tri_angle=mapping.init_min_tri_angle,
-                        refine_distortion=distortion["mapping"]["refined"])
+                        refine_distortion=distortion["mapping"]["refined"], abs_pose_min_num_inliers=min_inliers)
+
+                for attempts in range(1, mapping.attempts + 1):
+                    opts = options(attempts)
                     try:
                         found = colmap.map_incremental(db_path, images.image_dir, models_dir / str(attempts),
                                                        opts, len(images.names), progress)
@@ -426,12 +429,16 @@ def coarse_sfm(cfg: DictConfig, settings: RunSettings, images: ImageSet, out: Pa
                     found = _without_degenerate(found, rejected)
                     if found and (not models or rank(found) < rank(models)):
                         models = found
-                    if (models and max(m.num_reg_images() for m in models.values()) == len(images.names)
+                    if (models and max(_support(m, min_points)[0] for m in models.values()) == len(images.names)
                             and attempts >= least):
                         break
                 summary["mapping_attempts"] = attempts
+                if mapping.complete_min_num_inliers is not None and models and \
+                        max(_support(m, min_points)[0] for m in models.values()) < len(images.names):
+                    models = _complete_registration(settings, db_path, images, models_dir, models,
+                                                    options(1, mapping.complete_min_num_inliers), summary, progress)
                 if mapping.fallback == "global" and (
-                        not models or max(m.num_reg_images() for m in models.values()) < len(images.names)):
+                        not models or max(_support(m, min_points)[0] for m in models.values()) < len(images.names)):
                     models = _global_fallback(cfg, settings, db_path, images, models_dir, models, rejected,
                                               distortion["mapping"]["refined"], summary)
             elif mapping.mapper == "global":
@@ -460,7 +467,8 @@ def coarse_sfm(cfg: DictConfig, settings: RunSettings, images: ImageSet, out: Pa
                        f"verification.ransac_max_error={ransac_px:g} px, "
                        f"verification.min_inlier_ratio={verification.min_inlier_ratio})")
     summary["matcher"] = matcher_name
-    return sorted(models.values(), key=_model_rank), db_path, turns
+    min_points = settings.checks.min_image_points
+    return sorted(models.values(), key=lambda m: _model_rank(m, min_points)), db_path, turns
 
 
 def run_sfm(cfg: DictConfig, progress: bool = True) -> dict:
@@ -578,7 +586,7 @@ def _run_sfm(cfg: DictConfig, run_settings: RunSettings, out: Path, known_poses:
             found = _scales_retry(cfg, run_settings, images, out, stages, summary, progress, engine, ranked, first)
             if found is not None:
                 ranked, db_path, turns = found
-        if _wants_matcher_fallback(cfg, run_settings.mapping, ranked, len(images.names)):
+        if _wants_matcher_fallback(cfg, run_settings, ranked, len(images.names)):
             found = _matcher_fallback(cfg, run_settings, images, out, stages, summary, progress, engine, ranked)
             if found is not None:
                 (ranked, db_path, turns), failure = found, None
@@ -816,38 +824,108 @@ def _global_fallback(cfg: DictConfig, settings: RunSettings, db_path: Path, imag
     checks = settings.checks
     found = _global_models(cfg, settings.mapping, db_path, images, models_dir / "global", refine_distortion, rejected,
                            " (fallback)")
-    before = max((m.num_reg_images() for m in models.values()), default=0)
-    record = {"incremental_registered": before, "global_registered": 0, "explained_share": None,
-              "explained_inlier_share": None, "kept": False}
+    before = max((_support(m, checks.min_image_points) for m in models.values()), default=(0, 0))
+    record = {"incremental_registered": before[1], "incremental_supported": before[0], "global_registered": 0,
+              "global_supported": 0, "explained_share": None, "explained_inlier_share": None, "kept": False}
     if found:
-        best = min(found.values(), key=_model_rank)
+        best = min(found.values(), key=lambda m: _model_rank(m, checks.min_image_points))
         shares, kept = _replaces(best, db_path, checks, before)
-        record.update(global_registered=best.num_reg_images(), **shares, kept=kept)
+        supported, registered = _support(best, checks.min_image_points)
+        record.update(global_registered=registered, global_supported=supported, **shares, kept=kept)
     summary["mapping_fallback"] = record
     if record["kept"]:
-        log.info("mapping: the incremental mapper registered %d of %d images; the global mapper's model registers "
-                 "%d and explains %s: kept", before, len(images.names), record["global_registered"],
-                 _explained(record))
+        log.info("mapping: the incremental mapper registered %s of %d images; the global mapper's model registers "
+                 "%s and explains %s: kept", _registered(*before[::-1]), len(images.names),
+                 _registered(record["global_registered"], record["global_supported"]), _explained(record))
         return found
     if found:
-        log.info("mapping: the global mapper's model (%d images) explains %s: not kept (checks.min_explained_pairs=%g)",
-                 record["global_registered"], _explained(record), checks.min_explained_pairs)
+        log.info("mapping: the global mapper's model (%s images) explains %s: not kept (it must register more "
+                 "images on %d points or more, checks.min_image_points, and explain checks.min_explained_pairs=%g)",
+                 _registered(record["global_registered"], record["global_supported"]), _explained(record),
+                 checks.min_image_points, checks.min_explained_pairs)
     return models
 
 
-def _replaces(model, db_path: Path, checks, registered_before: int) -> tuple[dict, bool]:
-    """A fallback's best `model` against the models it would replace, which registered
-    `registered_before` images: `{"explained_share", "explained_inlier_share"}`, the share of the
+def _complete_registration(settings: RunSettings, db_path: Path, images: ImageSet, models_dir: Path, models: dict,
+                           opts, summary: dict, progress: bool) -> dict:
+    """The incremental mapper left images out: continue its best model with COLMAP's registration
+    threshold lowered from 30 2D-3D inliers to `mapping.complete_min_num_inliers` (`opts`: the
+    first attempt's options with that threshold). Quantized tracks of a texture-poor view barely continue across its pairs:
+    the shiny render's view 008 has 66 inliers with 007 but rests on 19 points once registered,
+    right. Kept when it registers more images (`_support`), explains at least
+    `checks.min_explained_pairs` of its verified pairs and as large a share of their inliers as
+    `checks.min_explained_inliers` (or the first model's share, where that is lower): a view
+    registered on a symmetric object's wrong pairs lowers it. Records `summary["mapping_completion"]`."""
+    from . import colmap
+
+    checks, min_points = settings.checks, settings.checks.min_image_points
+    key = min(models, key=lambda k: _model_rank(models[k], min_points))
+    best = models[key]
+    first = _pair_shares(best, db_path, checks)
+    before = _support(best, min_points)
+    record = {"min_num_inliers": settings.mapping.complete_min_num_inliers, "supported_before": before[0],
+              "registered_before": before[1], "supported": before[0], "registered": before[1],
+              "explained_share": None, "explained_inlier_share": None, "kept": False}
+    start = models_dir / "completion_input"
+    start.mkdir(parents=True, exist_ok=True)
+    best.write(str(start))
+    try:
+        found = colmap.map_incremental(db_path, images.image_dir, models_dir / "completion", opts,
+                                       len(images.names), progress, input_path=start)
+    except RuntimeError as e:
+        log.warning("mapping: continuing the best model failed: %s", error_line(e))
+        found = {}
+    if found:
+        grown = min(found.values(), key=lambda m: _model_rank(m, min_points))
+        shares = _pair_shares(grown, db_path, checks)
+        support = _support(grown, min_points)
+        floor = checks.min_explained_inliers if first["explained_inlier_share"] is None else \
+            min(checks.min_explained_inliers, first["explained_inlier_share"])
+        kept = support > before and shares["explained_share"] is not None and \
+            shares["explained_share"] >= checks.min_explained_pairs and shares["explained_inlier_share"] >= floor
+        record.update(supported=support[0], registered=support[1], **shares, kept=kept)
+    summary["mapping_completion"] = record
+    if record["kept"]:
+        log.info("mapping: the best model continued with %d 2D-3D inliers per image registers %s of %d images and "
+                 "explains %s: kept (mapping.complete_min_num_inliers)", record["min_num_inliers"],
+                 _registered(record["registered"], record["supported"]), len(images.names), _explained(record))
+        return {**{k: m for k, m in models.items() if k != key}, key: grown}
+    if found:
+        log.info("mapping: the best model continued with %d 2D-3D inliers per image registers %s images and "
+                 "explains %s: not kept", record["min_num_inliers"],
+                 _registered(record["registered"], record["supported"]), _explained(record))
+    return models
+
+
+def _support(rec, min_points: int) -> tuple[int, int]:
+    """`(supported, registered)` images of a model: those resting on at least `min_points` of its
+    points (`checks.min_image_points`), and all it registered. The global mapper places an image by
+    its pairs alone, whatever its tracks: on the shiny render it "registered" 9 views, two of them
+    on 2 and 10 points (one 15 deg off), against the incremental mapper's 8 on 151 or more. Models
+    are compared on the first, then the second."""
+    supported = sum(rec.images[i].num_points3D >= min_points for i in rec.reg_image_ids())
+    return int(supported), int(rec.num_reg_images())
+
+
+def _registered(registered: int, supported: int) -> str:
+    """'9 (7 on enough points)' where some images rest on too few points, else '9'."""
+    return str(registered) if supported == registered else f"{registered} ({supported} on enough points)"
+
+
+def _replaces(model, db_path: Path, checks, before: tuple[int, int]) -> tuple[dict, bool]:
+    """A fallback's best `model` against the models it would replace, whose best had `before`
+    (`_support`): `{"explained_share", "explained_inlier_share"}`, the share of the
     verified pairs of its images that its epipolar geometry explains and the share of their inlier
     matches in those pairs (`verified_pair_agreement`; None without such pairs), and whether it is
-    kept: it registers more images and explains at least `checks.min_explained_pairs` of the pairs.
+    kept: it registers more images (images on enough points first, `_support`) and explains at
+    least `checks.min_explained_pairs` of the pairs.
     The inlier share decides nothing here: on the low-textured rings the global models below
     `checks.min_explained_inliers` are wrong in part (a few views 10-100 deg off) and the
     incremental models they would give way to leave half the views out; the final model's check
     flags them (`evidence.model_evidence`)."""
     shares = _pair_shares(model, db_path, checks)
     share = shares["explained_share"]
-    return shares, model.num_reg_images() > registered_before and share is not None and \
+    return shares, _support(model, checks.min_image_points) > tuple(before) and share is not None and \
         share >= checks.min_explained_pairs
 
 
@@ -868,16 +946,17 @@ def _explained(record: dict) -> str:
             f"({100 * record['explained_inlier_share']:.0f} % of their inliers)")
 
 
-def _wants_matcher_fallback(cfg: DictConfig, mapping: MappingSettings, ranked, n_images: int) -> bool:
+def _wants_matcher_fallback(cfg: DictConfig, settings: RunSettings, ranked, n_images: int) -> bool:
     """`mapping.fallback_matcher` applies: the coarse stage built no model or its best leaves images
-    out, with a semi-dense or learned matcher other than the fallback, and a mapper that estimates
-    poses."""
+    out (or rests some on too few points, `_support`), with a semi-dense or learned matcher other
+    than the fallback, and a mapper that estimates poses."""
+    mapping = settings.mapping
     name = mapping.fallback_matcher
     if name is None or mapping.mapper == "known_poses" or cfg.matcher.get("name") in ("sift", name):
         return False
     if cfg.matcher.get("name") == OmegaConf.load(MATCHER_CONFIGS / f"{name}.yaml").get("name"):
         return False
-    return not ranked or ranked[0].num_reg_images() < n_images
+    return not ranked or _support(ranked[0], settings.checks.min_image_points)[0] < n_images
 
 
 def _matcher_fallback(cfg: DictConfig, settings: RunSettings, images: ImageSet, out: Path, stages: StageLog,
@@ -890,13 +969,14 @@ def _matcher_fallback(cfg: DictConfig, settings: RunSettings, images: ImageSet, 
     `<out>/database.db`, or None; records the comparison in `summary["matcher_fallback"]` (and, when
     kept, the replaced matcher's figures under its `replaced`). Its stages are `fallback_<stage>`."""
     name, checks = settings.mapping.fallback_matcher, settings.checks
-    before = ranked[0].num_reg_images() if ranked else 0
-    log.info("mapping: %s with %s registered %d of %d images; the coarse stage again with "
+    before = _support(ranked[0], checks.min_image_points) if ranked else (0, 0)
+    log.info("mapping: %s with %s registered %s of %d images; the coarse stage again with "
              "mapping.fallback_matcher=%s", "the best model" if ranked else "no model", cfg.matcher.get("name"),
-             before, len(images.names), name)
+             _registered(*before[::-1]), len(images.names), name)
     alt = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
     alt.matcher = OmegaConf.load(MATCHER_CONFIGS / f"{name}.yaml")
-    record = {"matcher": name, "registered_before": before, "registered": 0, "explained_share": None,
+    record = {"matcher": name, "registered_before": before[1], "supported_before": before[0], "registered": 0,
+              "supported": 0, "explained_share": None,
               "explained_inlier_share": None, "kept": False}
     found = _coarse_again(cfg, alt, settings, images, out, stages, summary, progress, engine, record, "fallback",
                           lambda best, db: _replaces(best, db, checks, before))
@@ -921,7 +1001,8 @@ def _wants_scales_retry(cfg: DictConfig, settings: RunSettings, ranked, db_path,
         return None
     found = _pair_shares(ranked[0], db_path, checks)
     share = found["explained_inlier_share"]
-    if ranked[0].num_reg_images() < n_images or (share is not None and share < checks.min_explained_inliers):
+    if _support(ranked[0], checks.min_image_points)[0] < n_images or (
+            share is not None and share < checks.min_explained_inliers):
         return found
     return None
 
@@ -935,20 +1016,22 @@ def _scales_retry(cfg: DictConfig, settings: RunSettings, images: ImageSet, out:
     `coarse_sfm`'s result for the kept models, their database moved to `<out>/database.db`, or None;
     records the comparison in `summary["scales_retry"]`. Its stages are `retry_<stage>`."""
     scales, checks = list(settings.mapping.retry_scales), settings.checks
-    before, share_before = ranked[0].num_reg_images(), first["explained_inlier_share"]
-    log.info("mapping: the best model registers %d of %d images and explains %s of its verified pairs' inliers; the "
-             "coarse stage again with XFeat* at scales %s (mapping.retry_scales)", before, len(images.names),
+    before, share_before = _support(ranked[0], checks.min_image_points), first["explained_inlier_share"]
+    log.info("mapping: the best model registers %s of %d images and explains %s of its verified pairs' inliers; the "
+             "coarse stage again with XFeat* at scales %s (mapping.retry_scales)", _registered(*before[::-1]),
+             len(images.names),
              "none" if share_before is None else f"{100 * share_before:.0f} %", scales)
     alt = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
     alt.matcher.scales = scales
-    record = {"scales": scales, "registered_before": before, "explained_inlier_share_before": share_before,
-              "registered": 0, "explained_share": None, "explained_inlier_share": None, "kept": False}
+    record = {"scales": scales, "registered_before": before[1], "supported_before": before[0],
+              "explained_inlier_share_before": share_before, "registered": 0, "supported": 0, "explained_share": None, "explained_inlier_share": None, "kept": False}
 
     def keep(best, db):
         shares = _pair_shares(best, db, checks)
         share = shares["explained_inlier_share"]
-        return shares, best.num_reg_images() >= before and share is not None and (
-            share_before is None or share > share_before or best.num_reg_images() > before)
+        support = _support(best, checks.min_image_points)
+        return shares, support >= before and share is not None and (
+            share_before is None or share > share_before or support > before)
 
     found = _coarse_again(cfg, alt, settings, images, out, stages, summary, progress, engine, record, "retry", keep,
                           isolated=True)
@@ -1042,7 +1125,8 @@ def _coarse_again(cfg: DictConfig, alt: DictConfig, settings: RunSettings, image
         if found is not None:
             best = found[0][0]
             shares, kept = keep(best, found[1])
-            record.update(registered=best.num_reg_images(), **shares, kept=kept)
+            record.update(registered=best.num_reg_images(),
+                          supported=_support(best, settings.checks.min_image_points)[0], **shares, kept=kept)
         stages.stages.update({f"{label}_{k}": v for k, v in sub_stages.stages.items()})
         if record["kept"]:
             record["replaced"] = {k: summary[k] for k in ("matcher", "pairs", "matches", "verified_pairs",
@@ -1056,6 +1140,8 @@ def _coarse_again(cfg: DictConfig, alt: DictConfig, settings: RunSettings, image
     return None
 
 
-def _model_rank(rec):
-    """Largest first: most registered images, then most points."""
-    return (-rec.num_reg_images(), -rec.num_points3D())
+def _model_rank(rec, min_points: int):
+    """Largest first: most images on `min_points` points or more, then most registered images, then
+    most points (`_support`)."""
+    supported, registered = _support(rec, min_points)
+    return (-supported, -registered, -rec.num_points3D())
