@@ -93,18 +93,22 @@ def test_verification_as_two_cameras_finds_the_same_geometry(tmp_path):
     assert counts[False] >= 58 and abs(counts[True] - counts[False]) <= 2
 
 
-def _ring_of_short_tracks(path, n=10, per_view=150, seed=0):
+def _ring_of_short_tracks(path, n=10, per_view=150, seed=0, arc_counts=None):
     """A ring of `n` cameras looking at the centre; the views (i, i+1, i+2) share their own 3D
     points, so no track is longer than three views (the short tracks of a texture-poor ring, the
-    global mapper's minimum). Returns the true cam_from_world poses by image name."""
+    global mapper's minimum). `arc_counts`: an open arc of len + 2 cameras over 150 deg instead,
+    group i of views (i, i+1, i+2) with arc_counts[i] points. Returns the true cam_from_world
+    poses by image name."""
     from dfsfm.geometry import Pose
     from dfsfm.sfm.colmap import verify_matches
 
     rng = np.random.default_rng(seed)
     cam = Camera("SIMPLE_RADIAL", 640, 480, np.array([500.0, 320.0, 240.0, 0.0]))
     poses = {}
+    if arc_counts is not None:
+        n = len(arc_counts) + 2
     for k in range(n):
-        a = 2 * np.pi * k / n
+        a = 2 * np.pi * k / n if arc_counts is None else np.radians(150.0) * k / (n - 1)
         centre = np.array([4 * np.cos(a), 4 * np.sin(a), 1.0])
         z = -centre / np.linalg.norm(centre)
         x = np.cross(z, [0, 0, 1.0]); x /= np.linalg.norm(x)
@@ -113,7 +117,8 @@ def _ring_of_short_tracks(path, n=10, per_view=150, seed=0):
     names = list(poses)
     kps = {v: [] for v in range(n)}
     matches = {}
-    for i in range(n):
+    for i in range(n if arc_counts is None else len(arc_counts)):
+        per_view = per_view if arc_counts is None else arc_counts[i]
         X = rng.uniform(-1, 1, (per_view, 3))
         views = [(i + s) % n for s in range(3)]
         index = {}
@@ -165,6 +170,57 @@ def test_the_global_mapper_is_kept_when_it_registers_more_and_agrees_with_the_pa
     assert _global_fallback(strict, validate_config(strict), db, images, tmp_path / "models2", {}, [], True,
                             summary) == {}
     assert not summary["mapping_fallback"]["kept"] and summary["mapping_fallback"]["global_registered"] == len(truth)
+
+
+def test_an_image_left_out_on_few_inliers_is_registered_by_continuing_the_model(tmp_path):
+    """`mapping.complete_min_num_inliers` (pipeline._complete_registration): the last view of an arc
+    shares only 20 points with the others, below COLMAP's 30 2D-3D inliers, so the incremental
+    mapper leaves it out. Continued with 15, the model registers it, with the right pose, and is
+    kept; a model that does not explain its pairs (an impossibly strict threshold) is not."""
+    from types import SimpleNamespace
+
+    from dfsfm.geometry import relative_pose, relative_pose_error
+    from dfsfm.sfm import colmap
+    from dfsfm.sfm.pipeline import _complete_registration, _model_rank, _support, validate_config
+    from helpers import sfm_config
+
+    db = tmp_path / "database.db"
+    truth = _ring_of_short_tracks(db, arc_counts=[150, 150, 150, 150, 150, 20])
+    images = SimpleNamespace(image_dir=tmp_path / "images", names=sorted(truth))
+    (tmp_path / "images").mkdir()
+    first = colmap.map_incremental(db, images.image_dir, tmp_path / "first",
+                                   colmap.incremental_options(2.0, 15, True, 1, 0, init_min_tri_angle=4.0),
+                                   len(truth), progress=False)
+    best = max(first.values(), key=lambda m: m.num_reg_images())
+    assert {best.images[i].name for i in best.reg_image_ids()} == set(sorted(truth)[:-1])
+    options = colmap.incremental_options(2.0, 15, True, 1, 0, init_min_tri_angle=4.0, abs_pose_min_num_inliers=15)
+    summary, cfg = {}, sfm_config()
+    kept = _complete_registration(validate_config(cfg), db, images, tmp_path / "models", first, options, summary,
+                                  progress=False)
+    record = summary["mapping_completion"]
+    assert record["kept"] and (record["registered_before"], record["registered"]) == (len(truth) - 1, len(truth))
+    assert record["supported"] == len(truth) and record["explained_inlier_share"] > 0.95
+    rec = max(kept.values(), key=lambda m: m.num_reg_images())
+    est = {rec.images[i].name: colmap.pose_from_colmap(rec.images[i].cam_from_world()) for i in rec.reg_image_ids()}
+    names = sorted(est)
+    errors = [relative_pose_error(relative_pose(truth[a], truth[b]), relative_pose(est[a], est[b]))[0]
+              for k, a in enumerate(names) for b in names[k + 1:]]
+    assert len(names) == len(truth) and np.max(errors) < 1.0  # degrees
+    # models rank by their images on 15 points or more first: the same model with its first and
+    # last views on 2 points each ranks below the model without the last view
+    weak = pycolmap.Reconstruction(rec)
+    for name in (names[0], names[-1]):
+        image_id = next(i for i in weak.reg_image_ids() if weak.images[i].name == name)
+        seen = [k for k, p in enumerate(weak.images[image_id].points2D) if p.has_point3D()]
+        for k in seen[2:]:
+            weak.delete_observation(image_id, k)
+    assert _support(weak, 15) == (len(truth) - 2, len(truth)) and _support(best, 15) == (len(truth) - 1,) * 2
+    assert _model_rank(rec, 15) < _model_rank(best, 15) < _model_rank(weak, 15)
+    summary = {}
+    strict = sfm_config(**{"checks.pair_max_error_px": 1e-4})
+    assert _complete_registration(validate_config(strict), db, images, tmp_path / "models2", first, options,
+                                  summary, progress=False) is first
+    assert not summary["mapping_completion"]["kept"] and summary["mapping_completion"]["registered"] == len(truth)
 
 
 # 27 quantized matches (the 8 px grid) of two views of a texture-less ring at twice the image size,
