@@ -839,8 +839,9 @@ def _global_fallback(cfg: DictConfig, settings: RunSettings, db_path: Path, imag
                  _registered(record["global_registered"], record["global_supported"]), _explained(record))
         return found
     if found:
-        log.info("mapping: the global mapper's model (%s images) explains %s: not kept (it must register more "
-                 "images on %d points or more, checks.min_image_points, and explain checks.min_explained_pairs=%g)",
+        log.info("mapping: the global mapper's model registers %s images and explains %s: not kept (it must "
+                 "register more images on %d points or more, checks.min_image_points, and explain "
+                 "checks.min_explained_pairs=%g)",
                  _registered(record["global_registered"], record["global_supported"]), _explained(record),
                  checks.min_image_points, checks.min_explained_pairs)
     return models
@@ -908,8 +909,8 @@ def _support(rec, min_points: int) -> tuple[int, int]:
 
 
 def _registered(registered: int, supported: int) -> str:
-    """'9 (7 on enough points)' where some images rest on too few points, else '9'."""
-    return str(registered) if supported == registered else f"{registered} ({supported} on enough points)"
+    """'9 (7 of them on enough points)' where some images rest on too few points, else '9'."""
+    return str(registered) if supported == registered else f"{registered} ({supported} of them on enough points)"
 
 
 def _replaces(model, db_path: Path, checks, before: tuple[int, int]) -> tuple[dict, bool]:
