@@ -98,7 +98,7 @@ mapping:
                         # AUC@3 19.3 -> 35.3 (docs/hard-scenes.md); the development scenes do not trigger it. It
                         # runs in a child process: a native crash there leaves the first model. null: off
   init_min_tri_angle: 4.0  # degrees; COLMAP's 16 finds no initial pair in small-baseline captures (5 views within 5 deg)
-  complete_min_num_inliers: 15  # incremental, leaving images out: the best model is continued with COLMAP's
+  complete_min_num_inliers: 15  # incremental, still leaving images out after the fallback: the best model is continued with COLMAP's
                         # registration threshold lowered from 30 2D-3D inliers to this, and kept when it registers
                         # more images on checks.min_image_points points and explains as large a share of its
                         # verified pairs' inliers (at least checks.min_explained_inliers, or the first model's

@@ -433,14 +433,16 @@ def coarse_sfm(cfg: DictConfig, settings: RunSettings, images: ImageSet, out: Pa
                             and attempts >= least):
                         break
                 summary["mapping_attempts"] = attempts
-                if mapping.complete_min_num_inliers is not None and models and \
-                        max(_support(m, min_points)[0] for m in models.values()) < len(images.names):
-                    models = _complete_registration(settings, db_path, images, models_dir, models,
-                                                    options(1, mapping.complete_min_num_inliers), summary, progress)
                 if mapping.fallback == "global" and (
                         not models or max(_support(m, min_points)[0] for m in models.values()) < len(images.names)):
                     models = _global_fallback(cfg, settings, db_path, images, models_dir, models, rejected,
                                               distortion["mapping"]["refined"], summary)
+                # last: a model continued on fewer inliers is right less often than the global mapper's
+                # (few_views: 22.4 against 64.8 at AUC@3 deg; a low-textured ring's view 100 deg off)
+                if mapping.complete_min_num_inliers is not None and models and \
+                        max(_support(m, min_points)[0] for m in models.values()) < len(images.names):
+                    models = _complete_registration(settings, db_path, images, models_dir, models,
+                                                    options(1, mapping.complete_min_num_inliers), summary, progress)
             elif mapping.mapper == "global":
                 models = _global_models(cfg, mapping, db_path, images, models_dir, distortion["mapping"]["refined"],
                                         rejected)
@@ -849,9 +851,10 @@ def _global_fallback(cfg: DictConfig, settings: RunSettings, db_path: Path, imag
 
 def _complete_registration(settings: RunSettings, db_path: Path, images: ImageSet, models_dir: Path, models: dict,
                            opts, summary: dict, progress: bool) -> dict:
-    """The incremental mapper left images out: continue its best model with COLMAP's registration
-    threshold lowered from 30 2D-3D inliers to `mapping.complete_min_num_inliers` (`opts`: the
-    first attempt's options with that threshold). Quantized tracks of a texture-poor view barely continue across its pairs:
+    """The best model (the incremental mapper's, or the global fallback's where kept) leaves images
+    out: continue it with COLMAP's incremental registration, its threshold lowered from 30 2D-3D
+    inliers to `mapping.complete_min_num_inliers` (`opts`: the first attempt's options with that
+    threshold). Quantized tracks of a texture-poor view barely continue across its pairs:
     the shiny render's view 008 has 66 inliers with 007 but rests on 19 points once registered,
     right. Kept when it registers more images (`_support`), explains at least
     `checks.min_explained_pairs` of its verified pairs and as large a share of their inliers as
