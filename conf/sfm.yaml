@@ -102,7 +102,7 @@ mapping:
                         # registration threshold lowered from 30 2D-3D inliers to this, and kept when it registers
                         # more images on checks.min_image_points points and explains as large a share of its
                         # verified pairs' inliers (at least checks.min_explained_inliers, or the first model's
-                        # share where that is lower). null: off
+                        # share where that is lower), its focal inside camera.plausible_focal_ratio. null: off
 
 checks:                 # the final model against its evidence (sfm/evidence.py): a failed check is a warning
   min_explained_pairs: 0.7  # the verified pairs of registered images the model explains, at least this share ...

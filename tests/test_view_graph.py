@@ -181,7 +181,8 @@ def test_an_image_left_out_on_few_inliers_is_registered_by_continuing_the_model(
 
     from dfsfm.geometry import relative_pose, relative_pose_error
     from dfsfm.sfm import colmap
-    from dfsfm.sfm.pipeline import _complete_registration, _model_rank, _support, validate_config
+    from dfsfm.sfm.pipeline import (_complete_registration, _completion_verdict, _model_rank, _support,
+                                    validate_config)
     from helpers import sfm_config
 
     db = tmp_path / "database.db"
@@ -216,6 +217,13 @@ def test_an_image_left_out_on_few_inliers_is_registered_by_continuing_the_model(
             weak.delete_observation(image_id, k)
     assert _support(weak, 15) == (len(truth) - 2, len(truth)) and _support(best, 15) == (len(truth) - 1,) * 2
     assert _model_rank(rec, 15) < _model_rank(best, 15) < _model_rank(weak, 15)
+    # the same continued model with its focal length run away (1,000 x the image side) is not kept
+    assert _completion_verdict(best, rec, db, validate_config(cfg))["kept"]
+    runaway = pycolmap.Reconstruction(rec)
+    for camera in runaway.cameras.values():
+        camera.params = np.r_[camera.params[0] * 1000 * 640 / 500, camera.params[1:]]
+    verdict = _completion_verdict(best, runaway, db, validate_config(cfg))
+    assert verdict["implausible_focal"] and not verdict["kept"]
     summary = {}
     strict = sfm_config(**{"checks.pair_max_error_px": 1e-4})
     assert _complete_registration(validate_config(strict), db, images, tmp_path / "models2", first, options,

@@ -437,10 +437,11 @@ def coarse_sfm(cfg: DictConfig, settings: RunSettings, images: ImageSet, out: Pa
                         not models or max(_support(m, min_points)[0] for m in models.values()) < len(images.names)):
                     models = _global_fallback(cfg, settings, db_path, images, models_dir, models, rejected,
                                               distortion["mapping"]["refined"], summary)
-                # last: a model continued on fewer inliers is right less often than the global mapper's
-                # (few_views: 22.4 against 64.8 at AUC@3 deg; a low-textured ring's view 100 deg off)
+                # last, and only for images left out: a model continued on fewer inliers is right less
+                # often than the global mapper's (few_views: 22.4 against 64.8 at AUC@3 deg), and
+                # continuing one whose images all are registered only adjusts it again
                 if mapping.complete_min_num_inliers is not None and models and \
-                        max(_support(m, min_points)[0] for m in models.values()) < len(images.names):
+                        max(m.num_reg_images() for m in models.values()) < len(images.names):
                     models = _complete_registration(settings, db_path, images, models_dir, models,
                                                     options(1, mapping.complete_min_num_inliers), summary, progress)
             elif mapping.mapper == "global":
@@ -859,17 +860,18 @@ def _complete_registration(settings: RunSettings, db_path: Path, images: ImageSe
     right. Kept when it registers more images (`_support`), explains at least
     `checks.min_explained_pairs` of its verified pairs and as large a share of their inliers as
     `checks.min_explained_inliers` (or the first model's share, where that is lower): a view
-    registered on a symmetric object's wrong pairs lowers it. Records `summary["mapping_completion"]`."""
+    registered on a symmetric object's wrong pairs lowers it. Nor is it kept when a camera's focal
+    length leaves `camera.plausible_focal_ratio` (where it was inside): on a texture-less ring two
+    more views came with a focal of 1,464 x the image side. Records `summary["mapping_completion"]`."""
     from . import colmap
 
     checks, min_points = settings.checks, settings.checks.min_image_points
     key = min(models, key=lambda k: _model_rank(models[k], min_points))
     best = models[key]
-    first = _pair_shares(best, db_path, checks)
     before = _support(best, min_points)
     record = {"min_num_inliers": settings.mapping.complete_min_num_inliers, "supported_before": before[0],
               "registered_before": before[1], "supported": before[0], "registered": before[1],
-              "explained_share": None, "explained_inlier_share": None, "kept": False}
+              "explained_share": None, "explained_inlier_share": None, "implausible_focal": False, "kept": False}
     start = models_dir / "completion_input"
     start.mkdir(parents=True, exist_ok=True)
     best.write(str(start))
@@ -881,13 +883,7 @@ def _complete_registration(settings: RunSettings, db_path: Path, images: ImageSe
         found = {}
     if found:
         grown = min(found.values(), key=lambda m: _model_rank(m, min_points))
-        shares = _pair_shares(grown, db_path, checks)
-        support = _support(grown, min_points)
-        floor = checks.min_explained_inliers if first["explained_inlier_share"] is None else \
-            min(checks.min_explained_inliers, first["explained_inlier_share"])
-        kept = support > before and shares["explained_share"] is not None and \
-            shares["explained_share"] >= checks.min_explained_pairs and shares["explained_inlier_share"] >= floor
-        record.update(supported=support[0], registered=support[1], **shares, kept=kept)
+        record.update(_completion_verdict(best, grown, db_path, settings))
     summary["mapping_completion"] = record
     if record["kept"]:
         log.info("mapping: the best model continued with %d 2D-3D inliers per image registers %s of %d images and "
@@ -896,9 +892,26 @@ def _complete_registration(settings: RunSettings, db_path: Path, images: ImageSe
         return {**{k: m for k, m in models.items() if k != key}, key: grown}
     if found:
         log.info("mapping: the best model continued with %d 2D-3D inliers per image registers %s images and "
-                 "explains %s: not kept", record["min_num_inliers"],
-                 _registered(record["registered"], record["supported"]), _explained(record))
+                 "explains %s%s: not kept", record["min_num_inliers"],
+                 _registered(record["registered"], record["supported"]), _explained(record),
+                 ", its focal length outside camera.plausible_focal_ratio" if record["implausible_focal"] else "")
     return models
+
+
+def _completion_verdict(best, grown, db_path: Path, settings: RunSettings) -> dict:
+    """`_complete_registration`'s rule for the continued model `grown` of `best`: `supported`,
+    `registered`, the explained shares, `implausible_focal` and `kept`."""
+    checks = settings.checks
+    first, shares = _pair_shares(best, db_path, checks), _pair_shares(grown, db_path, checks)
+    support = _support(grown, checks.min_image_points)
+    floor = checks.min_explained_inliers if first["explained_inlier_share"] is None else \
+        min(checks.min_explained_inliers, first["explained_inlier_share"])
+    runaway = len(focal_warnings(grown, settings.camera.plausible_focal_ratio)) > \
+        len(focal_warnings(best, settings.camera.plausible_focal_ratio))
+    kept = support > _support(best, checks.min_image_points) and shares["explained_share"] is not None and \
+        not runaway and shares["explained_share"] >= checks.min_explained_pairs and \
+        shares["explained_inlier_share"] >= floor
+    return {"supported": support[0], "registered": support[1], **shares, "implausible_focal": runaway, "kept": kept}
 
 
 def _support(rec, min_points: int) -> tuple[int, int]:
