@@ -132,6 +132,13 @@ def focal_determination(rec, refine_principal_point: bool = False, refine_distor
     return out
 
 
+def images_on_few_points(rec, min_points: int) -> list[tuple[int, str]]:
+    """`(points, name)` of the registered images resting on fewer than `min_points` of the model's
+    points (`checks.min_image_points`), fewest first."""
+    return sorted((rec.images[i].num_points3D, rec.images[i].name) for i in rec.reg_image_ids()
+                  if rec.images[i].num_points3D < min_points)
+
+
 def model_evidence(rec, db_path, settings: CheckSettings, intrinsics_known: bool = False,
                    refine_principal_point: bool = False, refine_distortion: bool = True,
                    num_threads: int = -1) -> tuple[dict, list[str]]:
@@ -147,8 +154,7 @@ def model_evidence(rec, db_path, settings: CheckSettings, intrinsics_known: bool
                         f"points over {registered} images; checks.min_observations_per_image="
                         f"{settings.min_observations_per_image}): too little evidence to fix each camera's pose and "
                         f"intrinsics reliably (a texture-poor scene?)")
-    weak = sorted((rec.images[i].num_points3D, rec.images[i].name) for i in rec.reg_image_ids()
-                  if rec.images[i].num_points3D < settings.min_image_points)
+    weak = images_on_few_points(rec, settings.min_image_points)
     evidence["images_below_min_points"] = [{"image": n, "points": int(c)} for c, n in weak]
     if weak:
         named = ", ".join(f"{n} ({c})" for c, n in weak[:5]) + (f" and {len(weak) - 5} more" if len(weak) > 5 else "")

@@ -920,8 +920,10 @@ def _support(rec, min_points: int) -> tuple[int, int]:
     its pairs alone, whatever its tracks: on the shiny render it "registered" 9 views, two of them
     on 2 and 10 points (one 15 deg off), against the incremental mapper's 8 on 151 or more. Models
     are compared on the first, then the second."""
-    supported = sum(rec.images[i].num_points3D >= min_points for i in rec.reg_image_ids())
-    return int(supported), int(rec.num_reg_images())
+    from .evidence import images_on_few_points
+
+    registered = int(rec.num_reg_images())
+    return registered - len(images_on_few_points(rec, min_points)), registered
 
 
 def _registered(registered: int, supported: int) -> str:
