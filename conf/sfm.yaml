@@ -134,6 +134,9 @@ refine:                 # iterative refinement: multi-view track refinement + bu
                         # tenths of a pixel off, and COLMAP's 1 px lets their 1-3 px tail pull the poses: development
                         # scenes' mean AUC@1/3/5 58.8/85.7/91.3 -> 60.5/86.4/91.7, hard benchmark (8 scenes)
                         # 33.0/56.9/66.9 -> 42.1/62.7/71.6 (docs/hard-scenes.md)
+  retriangulate: true   # after each iteration but the last, the verified matches that no track holds are triangulated
+                        # with the adjusted poses (two-view tracks too) and refined by the next iteration: thin
+                        # coarse models (the global mapper's, texture-poor rings) gain most. false: only completion / merging
   ba_max_iterations: 100
   ba_function_tolerance: 1.0e-6  # BA stops when an iteration lowers the cost by less than this fraction (0: COLMAP's, all ba_max_iterations)
   max_edge: 1024        # refiner features at most this many pixels on the longest side (0: full size)

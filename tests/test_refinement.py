@@ -266,6 +266,51 @@ def test_topology_adjustment_restores_removed_observations(coarse):
     assert added >= 90 and rec.compute_num_observations() >= before - 10
 
 
+def _thinned(cdir, out, keep_every=3):
+    """The coarse model with all but every `keep_every`-th 3D point deleted, written to `out`."""
+    rec = colmap.read_reconstruction(cdir / "coarse")
+    for k, pid in enumerate(sorted(rec.points3D)):
+        if k % keep_every:
+            rec.delete_point3D(pid)
+    colmap.write_model(rec, out)
+    return rec
+
+
+def test_triangulation_adds_the_tracks_of_untriangulated_matches(coarse, tmp_path):
+    """`TopologyAdjuster.triangulate`: the verified matches that no track holds become tracks again
+    with the model's poses, within the reprojection threshold; completion and merging alone cannot."""
+    _, cdir = coarse
+    full = colmap.read_reconstruction(cdir / "coarse")
+    rec = _thinned(cdir, tmp_path / "thin")
+    assert rec.num_points3D() < 0.4 * full.num_points3D()
+    with colmap.TopologyAdjuster(rec, cdir / "database.db") as ta:
+        assert ta.complete_and_merge(4.0) < 0.2 * (full.compute_num_observations() - rec.compute_num_observations())
+        before = rec.compute_num_observations()
+        added = ta.triangulate(4.0)
+        assert added == rec.compute_num_observations() - before > 0
+        ta.filter(4.0)  # the triangulator's test is angular: the refinement loop filters by pixels after it
+    assert rec.num_points3D() > 0.8 * full.num_points3D()
+    assert max(p.error for p in rec.points3D.values()) <= 4.0 + 1e-6
+    assert colmap.TopologyAdjuster(rec).triangulate(4.0) == 0  # no database, no correspondences
+
+
+def test_refinement_triangulates_between_iterations(scene, coarse, tmp_path):
+    """refine.retriangulate: after every iteration but the last, the untriangulated verified matches
+    become tracks, which the next iteration refines; off, a thinned model stays thin."""
+    _, cdir = coarse
+    _thinned(cdir, tmp_path / "thin")
+    runs = {}
+    for on in (True, False):
+        runs[on] = run_sfm(sfm_config(images=str(scene), output=str(tmp_path / str(on)), **{
+            "refine.input_model": str(tmp_path / "thin"), "refine.database": str(cdir / "database.db"),
+            "refine.iterations": 2, "refine.refiner": "none", "refine.retriangulate": on}), progress=False)
+    on, off = runs[True]["refinement"], runs[False]["refinement"]
+    assert on[0]["triangulated_observations"] > 0 and on[1]["triangulated_observations"] == 0
+    assert off[0]["triangulated_observations"] == off[1]["triangulated_observations"] == 0
+    assert on[1]["before_ba"]["points"] > 2 * off[1]["before_ba"]["points"]  # the second iteration starts with them
+    assert runs[True]["refined"]["points"] > 2 * runs[False]["refined"]["points"]
+
+
 def test_bundle_adjustment_keeps_the_gauge_view(coarse):
     _, cdir = coarse
     rec = colmap.read_reconstruction(cdir / "coarse")
@@ -399,6 +444,7 @@ def test_known_poses_mode_keeps_poses_fixed(scene, random_ckpt, tmp_path):
     ({"refine.precision": "half"}, "refine.precision='half'"),
     ({"refine.max_sigma_ratio": 0.5}, "refine.max_sigma_ratio=0.5"),
     ({"refine.ba_loss_scale": 0}, "refine.ba_loss_scale=0"),
+    ({"refine.retriangulate": "yes"}, "refine.retriangulate='yes'"),
 ])
 def test_bad_refine_options(scene, tmp_path, override, message):
     with pytest.raises(SfMError, match=message.replace(".", r"\.")):

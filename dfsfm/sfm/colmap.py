@@ -787,6 +787,23 @@ class TopologyAdjuster:
         self.mapper.complete_and_merge_tracks(o)
         return int(self.rec.compute_num_observations() - before)
 
+    def triangulate(self, max_error: float, min_tri_angle: float = 1.5) -> int:
+        """Observations added by triangulating, with the current poses and cameras, the database's
+        correspondences of every registered image that no track holds yet: new tracks (two-view ones
+        too), and longer ones where a correspondence continues a track (COLMAP's triangulator);
+        0 without a database."""
+        if self.mapper is None:
+            return 0
+        o = pycolmap.IncrementalTriangulatorOptions()
+        o.complete_max_reproj_error = float(max_error)
+        o.merge_max_reproj_error = float(max_error)
+        o.min_angle = float(min_tri_angle)
+        o.ignore_two_view_tracks = False
+        before = self.rec.compute_num_observations()
+        for image_id in sorted(self.rec.reg_image_ids()):
+            self.mapper.triangulate_image(o, int(image_id))
+        return int(self.rec.compute_num_observations() - before)
+
     def filter(self, max_error: float, min_tri_angle: float = 1.5) -> int:
         """Observations removed: reprojection error above `max_error`, negative depth, or a point
         seen under less than `min_tri_angle` degrees."""

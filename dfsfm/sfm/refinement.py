@@ -660,6 +660,7 @@ class RefineSettings:
     search: int | None = None  # the reference-location search width w (None: the checkpoint's)
     max_explained_drop: float = 0.1  # an iteration explaining this share fewer verified pairs is undone (1: off)
     ba_loss_scale: float = 0.5  # px: the Cauchy loss's scale in the iterations' bundle adjustments
+    retriangulate: bool = True  # new tracks from the untriangulated verified matches after each iteration but the last
 
     @classmethod
     def from_config(cls, r) -> "RefineSettings":
@@ -687,6 +688,8 @@ class RefineSettings:
                 lambda v: isinstance(v, (int, float)) and 0 < v <= 1, "a share in (0, 1] (1: off)")
         require(r.get("ba_loss_scale", 0.5), "refine.ba_loss_scale",
                 lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0, "a number > 0 (pixels)")
+        require(r.get("retriangulate", True), "refine.retriangulate", lambda v: isinstance(v, bool),
+                "true or false", number=False)
         return cls(int(r.iterations), refiner_kind(r.refiner), int(r.max_views), str(r.reference), int(r.ba_ta_rounds),
                    bool(r.topology), float(r.max_error), float(r.min_tri_angle), int(r.ba_max_iterations),
                    resolve_device(str(r.device)), int(r.max_edge), int(r.chunk_observations), int(r.batch_tracks),
@@ -695,7 +698,8 @@ class RefineSettings:
                    None if r.get("ckpt") is None else str(r.ckpt),
                    int((r.get("ncc") or {}).get("template", 15)), int((r.get("ncc") or {}).get("radius", 7)),
                    bool(r.get("transformer", True)), None if r.get("search") is None else int(r.search),
-                   float(r.get("max_explained_drop", 0.1)), float(r.get("ba_loss_scale", 0.5)))
+                   float(r.get("max_explained_drop", 0.1)), float(r.get("ba_loss_scale", 0.5)),
+                   bool(r.get("retriangulate", True)))
 
 
 def load_configured_refiner(settings: RefineSettings):
@@ -860,7 +864,7 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
                                                     num_threads=num_threads)
                 free_pp[0] = choice["refined"]
                 stat["principal_point"] = choice
-            added = removed = 0
+            added = removed = triangulated = 0
             with colmap.TopologyAdjuster(rec, db_path if settings.topology else None) as ta:
                 for _ in range(settings.ba_ta_rounds):
                     bundle_adjust()
@@ -868,6 +872,15 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
                         if settings.topology:
                             added += ta.complete_and_merge(settings.max_error)
                         removed += ta.filter(settings.max_error, settings.min_tri_angle)
+                if settings.retriangulate and settings.topology and it < settings.iterations - 1:
+                    # the verified matches no track holds, triangulated with the adjusted poses; the next
+                    # iteration refines them (none in the last: they would stay unrefined)
+                    bundle_adjust()
+                    with timed("triangulation"):
+                        triangulated = ta.triangulate(settings.max_error, settings.min_tri_angle)
+                        added += ta.complete_and_merge(settings.max_error)
+                    bundle_adjust()
+                    removed += ta.filter(settings.max_error, settings.min_tri_angle)
             bundle_adjust()
             if rec.num_points3D() == 0:
                 why = f"refinement iteration {it} left no 3D point within refine.max_error={settings.max_error} px"
@@ -895,6 +908,7 @@ def run_refinement(rec, settings: RefineSettings, net, load_image, db_path, out_
                     guard, previous = now, None
                     before_iteration = None  # only an undone first iteration goes back to it
             stat.update({"ta_added_observations": int(added), "filtered_observations": int(removed),
+                         "triangulated_observations": int(triangulated),
                          **colmap.reconstruction_stats(rec),
                          "seconds_by_part": {k: round(v, 3) for k, v in split.items()},
                          "ba_peak_bytes_per_observation": round(ba_memory[0], 1)})
