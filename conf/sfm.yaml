@@ -135,8 +135,9 @@ refine:                 # iterative refinement: multi-view track refinement + bu
                         # scenes' mean AUC@1/3/5 58.8/85.7/91.3 -> 60.5/86.4/91.7, hard benchmark (8 scenes)
                         # 33.0/56.9/66.9 -> 42.1/62.7/71.6 (docs/hard-scenes.md)
   retriangulate: true   # after each iteration but the last, the verified matches that no track holds are triangulated
-                        # with the adjusted poses (two-view tracks too) and refined by the next iteration: thin
-                        # coarse models (the global mapper's, texture-poor rings) gain most. false: only completion / merging
+                        # with the adjusted poses (two-view tracks too), adjusted, filtered at max_error and refined by
+                        # the next iteration: development scenes' mean AUC@1/3/5 60.5/86.4/91.7 -> 62.9/87.1/92.2, hard
+                        # benchmark 34.0/56.5/65.8 -> 40.0/61.9/71.4 (docs/hard-scenes.md). false: only completion / merging
   ba_max_iterations: 100
   ba_function_tolerance: 1.0e-6  # BA stops when an iteration lowers the cost by less than this fraction (0: COLMAP's, all ba_max_iterations)
   max_edge: 1024        # refiner features at most this many pixels on the longest side (0: full size)
