@@ -135,7 +135,9 @@ def test_a_failed_refinement_keeps_the_coarse_model_and_says_where(scene, refere
 
 def test_an_iteration_that_empties_the_model_keeps_the_one_before(scene, reference, tmp_path, monkeypatch, caplog):
     adjust, calls = colmap.bundle_adjust, []
-    per_iteration = int(config(scene, tmp_path).refine.ba_ta_rounds) + 1  # adjustments per iteration
+    refine = config(scene, tmp_path).refine
+    # the first iteration's adjustments: its rounds, the final one, and two around the triangulation
+    per_iteration = int(refine.ba_ta_rounds) + 1 + (2 if refine.retriangulate else 0)
 
     def then_empty(rec, *args, **kwargs):  # the second iteration's adjustments lose every point
         adjust(rec, *args, **kwargs)
