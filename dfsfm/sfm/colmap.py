@@ -776,13 +776,19 @@ class TopologyAdjuster:
         else:
             self.observations = pycolmap.ObservationManager(rec)
 
+    @staticmethod
+    def _triangulator_options(max_error: float) -> pycolmap.IncrementalTriangulatorOptions:
+        """COLMAP's triangulator with its completion and merging thresholds at `max_error` px."""
+        o = pycolmap.IncrementalTriangulatorOptions()
+        o.complete_max_reproj_error = float(max_error)
+        o.merge_max_reproj_error = float(max_error)
+        return o
+
     def complete_and_merge(self, max_error: float) -> int:
         """Observations added by completing and merging tracks (0 without a database)."""
         if self.mapper is None:
             return 0
-        o = pycolmap.IncrementalTriangulatorOptions()
-        o.complete_max_reproj_error = float(max_error)
-        o.merge_max_reproj_error = float(max_error)
+        o = self._triangulator_options(max_error)
         before = self.rec.compute_num_observations()
         self.mapper.complete_and_merge_tracks(o)
         return int(self.rec.compute_num_observations() - before)
@@ -794,9 +800,7 @@ class TopologyAdjuster:
         0 without a database."""
         if self.mapper is None:
             return 0
-        o = pycolmap.IncrementalTriangulatorOptions()
-        o.complete_max_reproj_error = float(max_error)
-        o.merge_max_reproj_error = float(max_error)
+        o = self._triangulator_options(max_error)
         o.min_angle = float(min_tri_angle)
         o.ignore_two_view_tracks = False
         before = self.rec.compute_num_observations()

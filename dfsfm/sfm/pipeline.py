@@ -1043,7 +1043,8 @@ def _scales_retry(cfg: DictConfig, settings: RunSettings, images: ImageSet, out:
     alt = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
     alt.matcher.scales = scales
     record = {"scales": scales, "registered_before": before[1], "supported_before": before[0],
-              "explained_inlier_share_before": share_before, "registered": 0, "supported": 0, "explained_share": None, "explained_inlier_share": None, "kept": False}
+              "explained_inlier_share_before": share_before, "registered": 0, "supported": 0,
+              "explained_share": None, "explained_inlier_share": None, "kept": False}
 
     def keep(best, db):
         shares = _pair_shares(best, db, checks)
