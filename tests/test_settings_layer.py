@@ -123,6 +123,7 @@ def test_validate_config_builds_every_stage_s_settings_and_checks_nothing_itself
     ({"mapping.retry_scales": 2}, "mapping.retry_scales=2 must be null or a list of pyramid scales > 0"),
     ({"mapping.complete_min_num_inliers": 3},
      "mapping.complete_min_num_inliers=3 must be null or an integer >= 6"),
+    ({"mapping.num_threads": 0}, "mapping.num_threads=0 must be -1 or an integer >= 1"),
     ({"refine.max_explained_drop": 0}, "refine.max_explained_drop=0 must be a share in"),
     ({"mapping.init_min_tri_angle": -4}, "mapping.init_min_tri_angle=-4 must be a number of degrees >= 0"),
     ({"demo.num_views": 1}, "demo.num_views=1: a scene needs at least 2 views"),

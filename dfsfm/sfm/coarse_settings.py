@@ -103,6 +103,7 @@ class MappingSettings:
     min_attempts_max_images: int = 100  # ... on collections of at most this many images
     retry_scales: tuple[float, ...] | None = None  # XFeat*'s pyramid scales for a second coarse stage (None: off)
     complete_min_num_inliers: int | None = None  # incremental: images left out registered on this many (None: off)
+    num_threads: int = 1  # the incremental mapper's threads (-1: the run's num_threads); 1 builds the same model every run
 
     @classmethod
     def from_config(cls, mapping) -> "MappingSettings":
@@ -138,9 +139,17 @@ class MappingSettings:
             require(complete, "mapping.complete_min_num_inliers",
                     lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 6,
                     "null or an integer >= 6 (2D-3D inliers; a pose has six degrees of freedom)")
+        threads = m.get("num_threads", 1)
+        require(threads, "mapping.num_threads",
+                lambda v: isinstance(v, int) and not isinstance(v, bool) and (v == -1 or v >= 1),
+                "-1 or an integer >= 1 (-1: the run's num_threads)")
         return cls(str(m.mapper), m.max_error, m.min_num_matches, m.min_model_size, m.attempts, str(fallback),
                    m.init_min_tri_angle, None if matcher is None else str(matcher), int(least), int(cap), scales,
-                   None if complete is None else int(complete))
+                   None if complete is None else int(complete), int(threads))
+
+    def threads(self, run_threads: int) -> int:
+        """The incremental mapper's COLMAP threads, given the run's `num_threads`."""
+        return int(run_threads) if self.num_threads == -1 else self.num_threads
 
     def max_error_px(self, r: float) -> float:
         """The mapper's reprojection threshold for keypoints of quantization cell `r`."""

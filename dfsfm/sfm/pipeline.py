@@ -413,7 +413,7 @@ def coarse_sfm(cfg: DictConfig, settings: RunSettings, images: ImageSet, out: Pa
                 def options(attempt: int, min_inliers: int | None = None):
                     return colmap.incremental_options(
                         mapping_px, mapping.min_num_matches,
-                        refine_intrinsics=not camera.known_intrinsics, num_threads=cfg.num_threads,
+                        refine_intrinsics=not camera.known_intrinsics, num_threads=mapping.threads(cfg.num_threads),
                         seed=int(cfg.seed) + attempt - 1, min_model_size=mapping.min_model_size,
                         init_min_tri_angle=mapping.init_min_tri_angle,
                         refine_distortion=distortion["mapping"]["refined"], abs_pose_min_num_inliers=min_inliers)
