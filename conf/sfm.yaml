@@ -113,6 +113,8 @@ checks:                 # the final model against its evidence (sfm/evidence.py)
   pair_max_error_px: 8.0    # ... lie within this Sampson distance of the model's epipolar geometry
   min_explained_inliers: 0.95  # and the explained pairs hold at least this share of all their inlier matches: a wrong
                                # model can explain most pairs yet leave out strong ones (docs/hard-scenes.md)
+  strongest_pairs: true     # and every registered image's strongest verified pair (most inliers) is explained: a
+                            # model that leaves one out is broken at that image, even where the shares pass
   min_observations_per_image: 100  # fewer observations per registered image is too little evidence
   min_image_points: 15      # a registered image resting on fewer of the model's points has a pose they do not fix
   focal_max_rel_sigma: 0.05 # a focal length whose standard deviation (final bundle adjustment) exceeds this fraction

@@ -110,7 +110,7 @@ def test_an_image_resting_on_few_points_is_flagged(tmp_path):
 
 @pytest.mark.parametrize("key,value", [("min_observations_per_image", 1.5), ("min_image_points", -1), ("focal_max_rel_sigma", 0), ("pair_max_error_px", -1),
                                        ("pair_min_explained", 1.5), ("min_explained_pairs", "all"),
-                                       ("min_explained_inliers", -0.1)])
+                                       ("min_explained_inliers", -0.1), ("strongest_pairs", "maybe")])
 def test_bad_check_options(key, value):
     with pytest.raises(SfMError, match=f"checks.{key}="):
         validate_config(sfm_config(**{f"checks.{key}": value}))

@@ -350,6 +350,55 @@ def test_a_model_wrong_in_one_camera_leaves_strong_pairs_unexplained(coarse_run)
     assert kept and shares["explained_inlier_share"] < settings.min_explained_inliers
 
 
+def test_a_model_that_does_not_explain_an_image_s_strongest_pair_is_flagged(coarse_run):
+    """checks.strongest_pairs: every registered image's strongest verified pair (most inliers) is
+    the one most likely right. One camera pitched by 10 degrees leaves its own strongest pair
+    unexplained, whatever share of the pairs and inliers the model still explains; the right model
+    explains every image's strongest pair. `checks.strongest_pairs=false` turns the check off."""
+    import pycolmap
+
+    from dfsfm.sfm.evidence import CheckSettings, model_evidence, verified_pair_agreement
+
+    summary, out = coarse_run
+    assert summary["evidence"]["verified_pairs"]["strongest_unexplained"] == []
+    right = colmap.read_reconstruction(out / "coarse")
+    assert verified_pair_agreement(right, out / "database.db")["strongest_unexplained"] == []
+    turn = pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([np.sin(np.radians(5)), 0.0, 0.0, np.cos(np.radians(5))])),
+                            np.zeros(3))
+    shares_only = CheckSettings(min_explained_pairs=0.0, min_explained_inliers=0.0)
+    for iid in sorted(right.reg_image_ids())[:3]:
+        rec = colmap.read_reconstruction(out / "coarse")
+        frame = rec.frames[rec.images[iid].frame_id]
+        frame.rig_from_world = turn * frame.rig_from_world
+        name = rec.images[iid].name
+        found = verified_pair_agreement(rec, out / "database.db")
+        broken = {b["image"]: b for b in found["strongest_unexplained"]}
+        assert name in broken and name in broken[name]["pair"] and broken[name]["explained"] < 0.5
+        assert all(b["inliers"] == max(n for n in _pair_inliers(out / "database.db", b["image"], rec))
+                   for b in broken.values())
+        evidence, warnings = model_evidence(rec, out / "database.db", shares_only, intrinsics_known=True)
+        assert len(warnings) == 1 and "checks.strongest_pairs" in warnings[0] and f"{name} (with " in warnings[0]
+        assert "checks.min_explained_pairs" not in warnings[0] and "checks.min_explained_inliers" not in warnings[0]
+        off = CheckSettings(min_explained_pairs=0.0, min_explained_inliers=0.0, strongest_pairs=False)
+        assert model_evidence(rec, out / "database.db", off, intrinsics_known=True)[1] == []
+
+
+def _pair_inliers(db_path, name, rec):
+    """The inlier counts of the verified pairs of image `name` with the model's other registered images."""
+    import pycolmap
+
+    registered = {rec.images[i].name for i in rec.reg_image_ids()}
+    with pycolmap.Database.open(str(db_path)) as db:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        ids, geoms = db.read_two_view_geometries()
+    counts = []
+    for pair_id, geom in zip(ids, geoms):
+        a, b = (names[i] for i in pycolmap.pair_id_to_image_pair(pair_id))
+        if name in (a, b) and a in registered and b in registered and len(geom.inlier_matches):
+            counts.append(len(geom.inlier_matches))
+    return counts
+
+
 def test_a_second_matcher_where_xfeat_leaves_views_out(tmp_path):
     """Four textured views 40 degrees apart (the hard-scene benchmark's few_views): XFeat*'s matches
     register two of them; the coarse stage again with mapping.fallback_matcher (ALIKED + LightGlue)

@@ -101,6 +101,8 @@ def _checks(ev: dict, warnings: int) -> str:
         weighted = vp.get("explained_inlier_share")
         parts.append(f"verified pairs explained {vp['explained_pairs']}/{vp['pairs']}"
                      + ("" if weighted is None else f" ({100 * weighted:.0f} % of inliers)"))
+        if vp.get("strongest_unexplained"):
+            parts.append(f"strongest pair unexplained for {len(vp['strongest_unexplained'])} image(s)")
     sig = [f["rel_sigma"] for f in ev.get("focal", {}).values() if f["rel_sigma"] is not None]
     if sig:
         parts.append(f"focal sigma {100 * max(sig):.2f} %")

@@ -8,7 +8,12 @@ reported as a success (`summary.json` `evidence` and `warnings`, the console, th
   disagree with the rest. Weighted by inliers: a wrong model can still explain most pairs when the
   pairs it leaves out are few but strong (the low-textured ring seed 5: 77 % of its pairs, holding
   87 % of their inlier matches, with six of its 16 views turned 90 deg), while a right one leaves out
-  only weak, wrong pairs (97-100 %).
+  only weak, wrong pairs (97-100 %). And image by image: each registered image's strongest
+  verified pair (the most inlier matches, with another registered image) is the pair most likely
+  right; a model that does not explain it is broken at that image (the low-textured ring seed 0 drawn
+  with seeds 1 and 2: 95 % of the inliers explained, but not the 95 of views 014-015, the ring
+  turned there by 84-99 deg). Right models of the development scenes and the hard benchmark explain
+  every image's strongest pair.
 - **Observations per image.** A right model of the development scenes has 439 (temple_sparse) to
   6,074 (lund_door) observations per registered image, the embedded textured scene 512; the
   embedded texture-poor scene's model, whose focal is 17 % off, 44.
@@ -46,6 +51,7 @@ class CheckSettings:
     min_observations_per_image: int = 100
     min_explained_inliers: float = 0.95
     min_image_points: int = 15
+    strongest_pairs: bool = True
 
     @classmethod
     def from_config(cls, c) -> "CheckSettings":
@@ -62,10 +68,12 @@ class CheckSettings:
             require(get(key, default), f"checks.{key}", lambda v: 0 <= v <= 1, "a fraction in [0, 1]")
         for key, default in (("min_observations_per_image", 100), ("min_image_points", 15)):
             require(get(key, default), f"checks.{key}", lambda v: isinstance(v, int) and v >= 0, "an integer >= 0")
+        require(get("strongest_pairs", True), "checks.strongest_pairs", lambda v: isinstance(v, bool),
+                "true or false", number=False)
         return cls(float(get("focal_max_rel_sigma", 0.05)), float(get("pair_max_error_px", 8.0)),
                    float(get("pair_min_explained", 0.5)), float(get("min_explained_pairs", 0.7)),
                    int(get("min_observations_per_image", 100)), float(get("min_explained_inliers", 0.95)),
-                   int(get("min_image_points", 15)))
+                   int(get("min_image_points", 15)), bool(get("strongest_pairs", True)))
 
 
 def essential_matrix(R, t) -> np.ndarray | None:
@@ -97,7 +105,8 @@ def verified_pair_agreement(rec, db_path: str | Path, max_error_px: float = 8.0,
     of its inlier matches within `max_error_px` (Sampson) of the model's epipolar geometry. A pair
     is explained when that share is at least `min_explained`. Returns the counts, the explained
     share of pairs and the share of all those pairs' inlier matches that lie in explained pairs
-    (None without such pairs), and the worst pairs by name."""
+    (None without such pairs), the worst pairs by name, and the images whose strongest pair (most
+    inliers; the first by name on a tie) is not explained (`strongest_unexplained`)."""
     from .colmap import verified_pair_geometry
 
     rows = [(a, b, len(x0), float(np.mean(sampson_px(E, x0, x1, focal) <= max_error_px)))
@@ -105,11 +114,18 @@ def verified_pair_agreement(rec, db_path: str | Path, max_error_px: float = 8.0,
     explained = [r for r in rows if r[3] >= min_explained]
     worst = sorted(rows, key=lambda r: r[3])[:5]
     inliers = sum(r[2] for r in rows)
+    strongest: dict[str, tuple] = {}
+    for row in sorted(rows, key=lambda r: (-r[2], r[0], r[1])):
+        for image in row[:2]:
+            strongest.setdefault(image, row)
+    broken = [{"image": image, "pair": [a, b], "inliers": n, "explained": round(f, 3)}
+              for image, (a, b, n, f) in sorted(strongest.items()) if f < min_explained]
     return {"pairs": len(rows), "explained_pairs": len(explained),
             "explained_share": round(len(explained) / len(rows), 4) if rows else None,
             "explained_inlier_share": round(sum(r[2] for r in explained) / inliers, 4) if inliers else None,
             "max_error_px": max_error_px, "min_explained": min_explained,
-            "least_explained": [{"pair": [a, b], "inliers": n, "explained": round(f, 3)} for a, b, n, f in worst]}
+            "least_explained": [{"pair": [a, b], "inliers": n, "explained": round(f, 3)} for a, b, n, f in worst],
+            "strongest_unexplained": broken}
 
 
 def focal_determination(rec, refine_principal_point: bool = False, refine_distortion: bool = True,
@@ -166,21 +182,29 @@ def model_evidence(rec, db_path, settings: CheckSettings, intrinsics_known: bool
         pairs = verified_pair_agreement(rec, db_path, settings.pair_max_error_px, settings.pair_min_explained)
         evidence["verified_pairs"] = pairs
         share, weighted = pairs["explained_share"], pairs["explained_inlier_share"]
+        broken = pairs["strongest_unexplained"] if settings.strongest_pairs else []
         if share is not None and (share < settings.min_explained_pairs
-                                  or weighted < settings.min_explained_inliers):
+                                  or weighted < settings.min_explained_inliers or broken):
             worst = ", ".join(f"({w['pair'][0]}, {w['pair'][1]}) {100 * w['explained']:.0f} %"
                               for w in pairs["least_explained"][:3])
             bars = []
             if share < settings.min_explained_pairs:
-                bars.append(f"checks.min_explained_pairs={settings.min_explained_pairs:g}")
+                bars.append(f"below checks.min_explained_pairs={settings.min_explained_pairs:g}")
             if weighted < settings.min_explained_inliers:
-                bars.append(f"checks.min_explained_inliers={settings.min_explained_inliers:g}")
+                bars.append(f"below checks.min_explained_inliers={settings.min_explained_inliers:g}")
+            if broken:
+                named = ", ".join(f"{b['image']} (with {b['pair'][1] if b['pair'][0] == b['image'] else b['pair'][0]}, "
+                                  f"{b['inliers']} inliers, {100 * b['explained']:.0f} % explained)" for b in broken[:4])
+                more = f" and {len(broken) - 4} more" if len(broken) > 4 else ""
+                bars.append(f"the strongest pair of {len(broken)} image(s) unexplained (checks.strongest_pairs): "
+                            f"{named}{more}")
             warnings.append(f"the model explains only {pairs['explained_pairs']} of the {pairs['pairs']} verified pairs "
                             f"of its images ({100 * share:.0f} %, holding {100 * weighted:.0f} % of their inlier "
-                            f"matches; below {' and '.join(bars)}: a pair is explained when "
+                            f"matches; {'; '.join(bars)}: a pair is explained when "
                             f"{100 * settings.pair_min_explained:.0f} % of its inlier matches lie within "
                             f"{settings.pair_max_error_px:g} px of the model's epipolar geometry; least explained: "
-                            f"{worst}); wrong pairs (a symmetric or repetitive scene) may have built a wrong model")
+                            f"{worst}); wrong pairs (a symmetric or repetitive scene) may have built a wrong model, or "
+                            f"a part of it turned against the rest")
     if not intrinsics_known:
         focal = focal_determination(rec, refine_principal_point, refine_distortion, num_threads)
         evidence["focal"] = focal
