@@ -15,6 +15,36 @@ def sfm_config(**overrides):
         return compose(config_name="sfm", overrides=[f"{k}={v}" for k, v in overrides.items()])
 
 
+def model_digest(folder) -> dict:
+    """What two runs that built the same model agree on: registered images, their poses and
+    cameras, the points (a COLMAP model folder)."""
+    import numpy as np
+
+    from dfsfm.sfm import colmap
+
+    rec = colmap.read_reconstruction(folder)
+    images = {rec.images[i].name: np.asarray(rec.images[i].cam_from_world().matrix()) for i in rec.reg_image_ids()}
+    xyz = np.array(sorted(tuple(p.xyz) for p in rec.points3D.values()))
+    params = {c: np.asarray(rec.cameras[c].params) for c in rec.cameras}
+    return {"images": images, "xyz": xyz, "params": params}
+
+
+def assert_same_model(a, b, atol=1e-6, rtol=1e-7):
+    """The COLMAP models in folders `a` and `b` agree (`model_digest`) within `atol` / `rtol`
+    (both 0: bit for bit)."""
+    import numpy as np
+
+    da, db = model_digest(a), model_digest(b)
+    assert da["images"].keys() == db["images"].keys()
+    for name in da["images"]:
+        np.testing.assert_allclose(da["images"][name], db["images"][name], atol=atol, rtol=rtol)
+    assert da["xyz"].shape == db["xyz"].shape
+    np.testing.assert_allclose(da["xyz"], db["xyz"], atol=atol, rtol=rtol)
+    assert da["params"].keys() == db["params"].keys()
+    for c in da["params"]:
+        np.testing.assert_allclose(da["params"][c], db["params"][c], atol=atol, rtol=rtol)
+
+
 def chromium():
     """The Chromium executable, or None (`.ci/run` installs the Debian package)."""
     import shutil

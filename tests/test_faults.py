@@ -46,27 +46,6 @@ def reference(scene, tmp_path_factory):
     return run_sfm(config(scene, out), progress=False), out
 
 
-def model_digest(folder: Path) -> dict:
-    """What two runs that built the same model agree on: registered images, their poses and
-    cameras, the points."""
-    rec = colmap.read_reconstruction(folder)
-    images = {rec.images[i].name: np.asarray(rec.images[i].cam_from_world().matrix()) for i in rec.reg_image_ids()}
-    xyz = np.array(sorted(tuple(p.xyz) for p in rec.points3D.values()))
-    params = {c: np.asarray(rec.cameras[c].params) for c in rec.cameras}
-    return {"images": images, "xyz": xyz, "params": params}
-
-
-def assert_same_model(a: Path, b: Path):
-    da, db = model_digest(a), model_digest(b)
-    assert da["images"].keys() == db["images"].keys()
-    for name in da["images"]:
-        np.testing.assert_allclose(da["images"][name], db["images"][name], atol=1e-6)
-    assert da["xyz"].shape == db["xyz"].shape
-    np.testing.assert_allclose(da["xyz"], db["xyz"], atol=1e-6)
-    for c in da["params"]:
-        np.testing.assert_allclose(da["params"][c], db["params"][c], atol=1e-6)
-
-
 def sfm_subprocess(images, output, kill_at=None, **overrides):
     env = {**os.environ, **({KILL_AT_ENV: kill_at} if kill_at else {})}
     args = [f"{k}={v}" for k, v in {**RUN, **overrides}.items()]
@@ -87,8 +66,8 @@ def test_a_killed_run_resumes_to_the_same_model(scene, reference, tmp_path, kill
     assert f"{done} of 10 pairs already matched" in caplog.text  # finished pairs are not matched again
     assert "did not finish" in caplog.text  # the dead run's lock was found and taken over
     assert summary["final_model"] == "refined"
-    assert_same_model(out / "refined", reference[1] / "refined")
-    assert_same_model(out / "coarse", reference[1] / "coarse")
+    helpers.assert_same_model(out / "refined", reference[1] / "refined")
+    helpers.assert_same_model(out / "coarse", reference[1] / "coarse")
     if kill_at == "refine_iter1":  # the killed run's iteration 0 was set aside, not left as if current
         assert (out / "previous" / "refined_iter0").is_dir()
 
@@ -104,7 +83,7 @@ def test_damaged_cache_data_is_rematched_with_a_warning(scene, reference, tmp_pa
     with caplog.at_level(logging.INFO, logger="dfsfm"):
         run_sfm(config(scene, out), progress=False)
     assert f"match cache {cache_file}" in caplog.text and "damaged" in caplog.text
-    assert_same_model(out / "refined", reference[1] / "refined")
+    helpers.assert_same_model(out / "refined", reference[1] / "refined")
     caplog.clear()
     with caplog.at_level(logging.INFO, logger="dfsfm"):  # the rerun after the repair: all good
         run_sfm(config(scene, out, **{"refine.iterations": 0}), progress=False)
@@ -128,7 +107,7 @@ def test_a_failed_refinement_keeps_the_coarse_model_and_says_where(scene, refere
     with pytest.raises(SfMError) as err:
         run_sfm(config(scene, out, **{"refine.max_error": 1e-4}), progress=False)
     assert "the coarse model (5 images" in str(err.value) and str(out / "coarse") in str(err.value)
-    assert_same_model(out / "coarse", reference[1] / "coarse")
+    helpers.assert_same_model(out / "coarse", reference[1] / "coarse")
     assert (out / "report.html").is_file()  # the report shows the coarse model and the error
     assert "refinement failed" in (out / "report.html").read_text()
 
@@ -154,7 +133,7 @@ def test_an_iteration_that_empties_the_model_keeps_the_one_before(scene, referen
     assert "refinement iteration 1 left no 3D point" in summary["refinement_stopped"]
     assert "the model of iteration 0 is kept" in caplog.text and [h["iteration"] for h in summary["refinement"]] == [0]
     assert summary["final_model"] == "refined" and "error" not in summary
-    assert_same_model(out / "refined", reference[1] / "refined_iter0")
+    helpers.assert_same_model(out / "refined", reference[1] / "refined_iter0")
 
 
 # ---- two runs, one folder ------------------------------------------------------------------------------

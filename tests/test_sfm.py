@@ -374,29 +374,15 @@ def test_a_model_that_does_not_explain_an_image_s_strongest_pair_is_flagged(coar
         found = verified_pair_agreement(rec, out / "database.db")
         broken = {b["image"]: b for b in found["strongest_unexplained"]}
         assert name in broken and name in broken[name]["pair"] and broken[name]["explained"] < 0.5
-        assert all(b["inliers"] == max(n for n in _pair_inliers(out / "database.db", b["image"], rec))
-                   for b in broken.values())
+        registered = {rec.images[i].name for i in rec.reg_image_ids()}
+        counts = [(a, b, n) for a, b, n in colmap.verified_pair_counts(out / "database.db")
+                  if n and a in registered and b in registered]
+        assert all(b["inliers"] == max(n for x, y, n in counts if b["image"] in (x, y)) for b in broken.values())
         evidence, warnings = model_evidence(rec, out / "database.db", shares_only, intrinsics_known=True)
         assert len(warnings) == 1 and "checks.strongest_pairs" in warnings[0] and f"{name} (with " in warnings[0]
         assert "checks.min_explained_pairs" not in warnings[0] and "checks.min_explained_inliers" not in warnings[0]
         off = CheckSettings(min_explained_pairs=0.0, min_explained_inliers=0.0, strongest_pairs=False)
         assert model_evidence(rec, out / "database.db", off, intrinsics_known=True)[1] == []
-
-
-def _pair_inliers(db_path, name, rec):
-    """The inlier counts of the verified pairs of image `name` with the model's other registered images."""
-    import pycolmap
-
-    registered = {rec.images[i].name for i in rec.reg_image_ids()}
-    with pycolmap.Database.open(str(db_path)) as db:
-        names = {im.image_id: im.name for im in db.read_all_images()}
-        ids, geoms = db.read_two_view_geometries()
-    counts = []
-    for pair_id, geom in zip(ids, geoms):
-        a, b = (names[i] for i in pycolmap.pair_id_to_image_pair(pair_id))
-        if name in (a, b) and a in registered and b in registered and len(geom.inlier_matches):
-            counts.append(len(geom.inlier_matches))
-    return counts
 
 
 def test_a_second_matcher_where_xfeat_leaves_views_out(tmp_path):

@@ -233,11 +233,12 @@ def test_an_image_left_out_on_few_inliers_is_registered_by_continuing_the_model(
 
 def test_the_incremental_mapper_builds_the_same_model_on_every_run(tmp_path):
     """`mapping.num_threads` (default 1): COLMAP's incremental mapper on more than one thread builds
-    models that differ from call to call on the same matches (Ceres's parallel sums); on one, a
-    rerun in the same process builds the same model, whatever the run's `num_threads`."""
+    models that differ from call to call on the same matches (its threads' work interleaves
+    differently); on one, a rerun in the same process builds the same model, whatever the run's
+    `num_threads`."""
     from dfsfm.sfm import colmap
     from dfsfm.sfm.pipeline import validate_config
-    from helpers import sfm_config
+    from helpers import assert_same_model, sfm_config
 
     mapping = validate_config(sfm_config(num_threads=-1)).mapping
     assert mapping.num_threads == 1 and mapping.threads(-1) == 1 and mapping.threads(8) == 1
@@ -245,24 +246,17 @@ def test_the_incremental_mapper_builds_the_same_model_on_every_run(tmp_path):
     db = tmp_path / "database.db"
     truth = _ring_of_short_tracks(db, n=12, seed=3)
     (tmp_path / "images").mkdir()
-    digests = []
+    models = []
     for run in range(3):
         found = colmap.map_incremental(db, tmp_path / "images", tmp_path / str(run),
                                        colmap.incremental_options(2.0, 15, True, mapping.threads(-1), 0,
                                                                   init_min_tri_angle=4.0),
                                        len(truth), progress=False)
-        rec = max(found.values(), key=lambda m: m.num_reg_images())
-        poses = {rec.images[i].name: np.asarray(rec.images[i].cam_from_world().matrix()) for i in rec.reg_image_ids()}
-        xyz = np.array(sorted(tuple(p.xyz) for p in rec.points3D.values()))
-        digests.append((poses, xyz, [np.asarray(c.params) for c in rec.cameras.values()]))
-    assert len(digests[0][0]) >= len(truth) - 1
-    for poses, xyz, params in digests[1:]:
-        assert poses.keys() == digests[0][0].keys()
-        for name in poses:
-            np.testing.assert_array_equal(poses[name], digests[0][0][name])
-        np.testing.assert_array_equal(xyz, digests[0][1])
-        for a, b in zip(params, digests[0][2]):
-            np.testing.assert_array_equal(a, b)
+        key = max(found, key=lambda k: found[k].num_reg_images())
+        assert found[key].num_reg_images() >= len(truth) - 1
+        models.append(tmp_path / str(run) / str(key))
+    for model in models[1:]:
+        assert_same_model(model, models[0], atol=0, rtol=0)
 
 
 # 27 quantized matches (the 8 px grid) of two views of a texture-less ring at twice the image size,
