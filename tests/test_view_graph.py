@@ -259,6 +259,42 @@ def test_the_incremental_mapper_builds_the_same_model_on_every_run(tmp_path):
         assert_same_model(model, models[0], atol=0, rtol=0)
 
 
+def test_mapping_attempts_side_by_side_build_the_models_they_build_one_after_another(tmp_path):
+    """The attempts made whatever the first gives run side by side in threads, one single-threaded
+    mapper per core: each attempt's models are those it builds alone, to the last bit, and they come
+    back in attempt order; later attempts run only when asked for."""
+    from dfsfm.sfm import colmap
+    from helpers import assert_same_model
+
+    db = tmp_path / "database.db"
+    truth = _ring_of_short_tracks(db, n=12, seed=3)
+    (tmp_path / "images").mkdir()
+
+    def options(k):
+        return colmap.incremental_options(2.0, 15, True, 1, k - 1, init_min_tri_angle=4.0)
+
+    runs = {}
+    for side in (1, 2):
+        out = tmp_path / f"side{side}"
+        got = colmap.map_incremental_attempts(db, tmp_path / "images", out, options, attempts=3,
+                                              num_images=len(truth), ahead=2, side_by_side=side, progress=False)
+        runs[side] = [next(got), next(got)]
+        assert [k for k, _, _ in runs[side]] == [1, 2] and all(e is None for _, _, e in runs[side])
+        assert not (out / "3").exists()  # the third attempt waits to be asked for
+        k, found, error = next(got)
+        assert k == 3 and error is None and found
+    for (k, one, _), (_, two, _) in zip(runs[1], runs[2]):
+        assert sorted(one) == sorted(two)
+        for key in one:
+            assert one[key].num_reg_images() >= len(truth) - 1
+            assert_same_model(tmp_path / "side2" / str(k) / str(key), tmp_path / "side1" / str(k) / str(key),
+                              atol=0, rtol=0)
+    # two seeds, two different models: the comparison above can tell attempts apart
+    assert runs[1][0][1][0].num_points3D() != runs[1][1][1][0].num_points3D() or \
+        not np.allclose(runs[1][0][1][0].images[1].cam_from_world().matrix(),
+                        runs[1][1][1][0].images[1].cam_from_world().matrix(), atol=0, rtol=0)
+
+
 # 27 quantized matches (the 8 px grid) of two views of a texture-less ring at twice the image size,
 # (x0, y0, x1, y1): many on one grid row in both views, so some RANSAC samples of six are exactly
 # degenerate, where pycolmap's shared-focal solver crashed the process (seed 0 among them)

@@ -387,15 +387,15 @@ def incremental_options(max_error: float, min_num_matches: int, refine_intrinsic
 
 def map_incremental(db_path: str | Path, image_dir: str | Path, out_dir: str | Path,
                     options: pycolmap.IncrementalPipelineOptions, num_images: int,
-                    progress: bool = True, input_path: str | Path | None = None) -> dict[int, pycolmap.Reconstruction]:
+                    progress: bool = True, input_path: str | Path | None = None,
+                    desc: str = "mapping", position: int | None = None) -> dict[int, pycolmap.Reconstruction]:
     """pycolmap.incremental_mapping with a progress bar over registered images; `input_path`: a
     model on disk that the mapper continues (registering the images it lacks) instead of starting
     from an initial pair."""
-    from tqdm import tqdm
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    with tqdm(total=num_images, desc="mapping", unit="img", disable=not progress) as bar:
+    with tqdm(total=num_images, desc=desc, unit="img", disable=not progress, position=position,
+              leave=position is None) as bar:
         def initial():
             bar.update(2)
 
@@ -406,6 +406,36 @@ def map_incremental(db_path: str | Path, image_dir: str | Path, out_dir: str | P
                                             input_path="" if input_path is None else str(input_path),
                                             initial_image_pair_callback=initial,
                                             next_image_callback=next_image)
+
+
+def map_incremental_attempts(db_path: str | Path, image_dir: str | Path, out_dir: str | Path, options,
+                             attempts: int, num_images: int, ahead: int = 1, side_by_side: int = 1,
+                             progress: bool = True):
+    """Attempts 1..`attempts` of the incremental mapper (`options(k)`: attempt k's options; its
+    models under `out_dir/k`), yielded in order as (k, models, error): models {} and the
+    RuntimeError where pycolmap built nothing. The first `ahead` attempts, which the caller takes
+    whatever they give, run `side_by_side` at a time in threads (pycolmap releases the GIL while it
+    maps); the later ones only when the caller asks for them. A mapper on one thread builds the same
+    model side by side as alone, so the result does not depend on `side_by_side`."""
+    def run(k: int, position: int | None = None):
+        try:
+            return map_incremental(db_path, image_dir, Path(out_dir) / str(k), options(k), num_images, progress,
+                                   desc=f"mapping {k}" if position is not None else "mapping",
+                                   position=position), None
+        except RuntimeError as e:  # pycolmap on odd data: this attempt built nothing
+            return {}, e
+
+    first = min(int(ahead), int(attempts))
+    if side_by_side > 1 and first > 1:
+        with ThreadPoolExecutor(min(int(side_by_side), first)) as pool:
+            futures = [pool.submit(run, k, (k - 1) % side_by_side) for k in range(1, first + 1)]
+            done = [f.result() for f in futures]
+    else:
+        done = [run(k) for k in range(1, first + 1)]
+    for k, (found, error) in enumerate(done, 1):
+        yield k, found, error
+    for k in range(first + 1, int(attempts) + 1):
+        yield (k, *run(k))
 
 
 def map_global(db_path: str | Path, image_dir: str | Path, out_dir: str | Path, num_threads: int,

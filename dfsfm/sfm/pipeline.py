@@ -418,14 +418,19 @@ def coarse_sfm(cfg: DictConfig, settings: RunSettings, images: ImageSet, out: Pa
                         init_min_tri_angle=mapping.init_min_tri_angle,
                         refine_distortion=distortion["mapping"]["refined"], abs_pose_min_num_inliers=min_inliers)
 
-                for attempts in range(1, mapping.attempts + 1):
-                    opts = options(attempts)
-                    try:
-                        found = colmap.map_incremental(db_path, images.image_dir, models_dir / str(attempts),
-                                                       opts, len(images.names), progress)
-                    except RuntimeError as e:  # pycolmap on odd data: this attempt built nothing
-                        log.warning("mapping attempt %d failed: %s", attempts, error_line(e))
-                        found = {}
+                # the attempts made whatever the first gives run side by side, as many as the run's threads
+                # hold mappers of mapping.num_threads (one model each way: a mapper on one thread is
+                # deterministic)
+                side = max(1, thread_count(cfg.num_threads) // thread_count(mapping.threads(cfg.num_threads)))
+                side = min(side, least, mapping.attempts)
+                if side > 1:
+                    log.info("mapping: attempts 1-%d side by side (%d at a time)", min(least, mapping.attempts), side)
+                summary["mapping_side_by_side"] = side
+                for attempts, found, error in colmap.map_incremental_attempts(
+                        db_path, images.image_dir, models_dir, options, mapping.attempts, len(images.names),
+                        ahead=least, side_by_side=side, progress=progress):
+                    if error is not None:
+                        log.warning("mapping attempt %d failed: %s", attempts, error_line(error))
                     found = _without_degenerate(found, rejected)
                     if found and (not models or rank(found) < rank(models)):
                         models = found
