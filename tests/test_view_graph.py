@@ -295,6 +295,41 @@ def test_mapping_attempts_side_by_side_build_the_models_they_build_one_after_ano
                         runs[1][1][1][0].images[1].cam_from_world().matrix(), atol=0, rtol=0)
 
 
+def test_a_failed_attempt_side_by_side_stops_the_others(tmp_path):
+    """Side by side, an attempt that raises anything but pycolmap's RuntimeError (a Ctrl-C
+    reaches the run's thread the same way) stops the other mappers at their next registration, and
+    the exception goes on without waiting for them: no model is written. A mapper told to stop
+    raises `MappingStopped` before its first registration."""
+    import threading
+
+    import pytest
+
+    from dfsfm.sfm import colmap
+
+    db = tmp_path / "database.db"
+    truth = _ring_of_short_tracks(db, n=12, seed=3)
+    (tmp_path / "images").mkdir()
+
+    def options(k):
+        if k == 1:
+            raise ValueError("attempt 1's options")
+        return colmap.incremental_options(2.0, 15, True, 1, k - 1, init_min_tri_angle=4.0)
+
+    with pytest.raises(ValueError, match="attempt 1's options"):
+        list(colmap.map_incremental_attempts(db, tmp_path / "images", tmp_path / "side", options, attempts=2,
+                                             num_images=len(truth), ahead=2, side_by_side=2, progress=False))
+    assert not (tmp_path / "side" / "2" / "0").exists()
+    stop = threading.Event()
+    stop.set()
+    with pytest.raises(colmap.MappingStopped):
+        colmap.map_incremental(db, tmp_path / "images", tmp_path / "stopped", options(2), len(truth),
+                               progress=False, stop=stop)
+    assert not (tmp_path / "stopped" / "0").exists()
+    assert colmap.map_incremental(db, tmp_path / "images", tmp_path / "free", options(2), len(truth),
+                                  progress=False, stop=threading.Event())
+    assert (tmp_path / "free" / "0").is_dir()  # where a mapper that is not stopped writes its model
+
+
 # 27 quantized matches (the 8 px grid) of two views of a texture-less ring at twice the image size,
 # (x0, y0, x1, y1): many on one grid row in both views, so some RANSAC samples of six are exactly
 # degenerate, where pycolmap's shared-focal solver crashed the process (seed 0 among them)

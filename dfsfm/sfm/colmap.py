@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -385,21 +386,30 @@ def incremental_options(max_error: float, min_num_matches: int, refine_intrinsic
     return o
 
 
+class MappingStopped(Exception):
+    """A mapper stopped at its next registration because the run no longer waits for it."""
+
+
 def map_incremental(db_path: str | Path, image_dir: str | Path, out_dir: str | Path,
                     options: pycolmap.IncrementalPipelineOptions, num_images: int,
                     progress: bool = True, input_path: str | Path | None = None,
-                    desc: str = "mapping", position: int | None = None) -> dict[int, pycolmap.Reconstruction]:
+                    desc: str = "mapping", position: int | None = None,
+                    stop: threading.Event | None = None) -> dict[int, pycolmap.Reconstruction]:
     """pycolmap.incremental_mapping with a progress bar over registered images; `input_path`: a
     model on disk that the mapper continues (registering the images it lacks) instead of starting
-    from an initial pair."""
+    from an initial pair. Once `stop` is set, `MappingStopped` at the next registration."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     with tqdm(total=num_images, desc=desc, unit="img", disable=not progress, position=position,
               leave=position is None) as bar:
         def initial():
+            if stop is not None and stop.is_set():
+                raise MappingStopped(desc)
             bar.update(2)
 
         def next_image():
+            if stop is not None and stop.is_set():
+                raise MappingStopped(desc)
             bar.update(1)
 
         return pycolmap.incremental_mapping(str(db_path), str(image_dir), str(out_dir), options=options,
@@ -416,12 +426,16 @@ def map_incremental_attempts(db_path: str | Path, image_dir: str | Path, out_dir
     RuntimeError where pycolmap built nothing. The first `ahead` attempts, which the caller takes
     whatever they give, run `side_by_side` at a time in threads (pycolmap releases the GIL while it
     maps); the later ones only when the caller asks for them. A mapper on one thread builds the same
-    model side by side as alone, so the result does not depend on `side_by_side`."""
+    model side by side as alone, so the result does not depend on `side_by_side`. Where one of them
+    raises anything else (or the run is interrupted), the others stop at their next registration
+    and the exception goes on at once."""
+    stop = threading.Event()
+
     def run(k: int, position: int | None = None):
         try:
             return map_incremental(db_path, image_dir, Path(out_dir) / str(k), options(k), num_images, progress,
                                    desc=f"mapping {k}" if position is not None else "mapping",
-                                   position=position), None
+                                   position=position, stop=stop), None
         except RuntimeError as e:  # pycolmap on odd data: this attempt built nothing
             return {}, e
 
@@ -429,7 +443,11 @@ def map_incremental_attempts(db_path: str | Path, image_dir: str | Path, out_dir
     if side_by_side > 1 and first > 1:
         with ThreadPoolExecutor(min(int(side_by_side), first)) as pool:
             futures = [pool.submit(run, k, (k - 1) % side_by_side) for k in range(1, first + 1)]
-            done = [f.result() for f in futures]
+            try:
+                done = [f.result() for f in futures]
+            except BaseException:
+                stop.set()
+                raise
     else:
         done = [run(k) for k in range(1, first + 1)]
     for k, (found, error) in enumerate(done, 1):
