@@ -103,9 +103,10 @@ mapping:
                         # more images on checks.min_image_points points and explains as large a share of its
                         # verified pairs' inliers (at least checks.min_explained_inliers, or the first model's
                         # share where that is lower), its focal inside camera.plausible_focal_ratio. null: off
-  num_threads: 1        # the incremental mapper's threads (its attempts and the completion). On more than one its
-                        # models differ from run to run on the same matches (the shiny render: 8 or 10 views, AUC@3
-                        # 21.7 to 55.9); on one a rerun builds the same model. -1: the run's num_threads
+  num_threads: 1        # the mappers' threads (the incremental mapper's attempts and completion, the global mapper).
+                        # On more than one their models differ from run to run on the same matches (the shiny render:
+                        # 8 or 10 views, AUC@3 21.7 to 55.9); on one a rerun builds the same model. The incremental
+                        # attempts made whatever the first gives run side by side, one per core. -1: the run's num_threads
 
 checks:                 # the final model against its evidence (sfm/evidence.py): a failed check is a warning
   min_explained_pairs: 0.7  # the verified pairs of registered images the model explains, at least this share ...

@@ -172,6 +172,42 @@ def test_the_global_mapper_is_kept_when_it_registers_more_and_agrees_with_the_pa
     assert not summary["mapping_fallback"]["kept"] and summary["mapping_fallback"]["global_registered"] == len(truth)
 
 
+def test_the_global_mapper_runs_on_the_mapping_threads_and_repeats_its_model(tmp_path, monkeypatch):
+    """The global mapper (the fallback, or `mapping.mapper=global`) runs on `mapping.num_threads`
+    (default 1) whatever the run's `num_threads`: on one thread it builds the same model to the
+    last bit on every call (on two its positions differ by about 1e-8 from call to call)."""
+    from types import SimpleNamespace
+
+    from dfsfm.sfm import colmap
+    from dfsfm.sfm.pipeline import _global_models, validate_config
+    from helpers import assert_same_model, sfm_config
+
+    db = tmp_path / "database.db"
+    truth = _ring_of_short_tracks(db, n=12, seed=5)
+    images = SimpleNamespace(image_dir=tmp_path / "images", names=sorted(truth))
+    (tmp_path / "images").mkdir()
+    calls, real = [], colmap.map_global
+
+    def recorded(*args, **kwargs):
+        calls.append(args[3])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(colmap, "map_global", recorded)
+    models = []
+    for run, overrides in enumerate(({"num_threads": 2}, {"num_threads": 2}, {"num_threads": 1})):
+        cfg = sfm_config(**overrides)
+        found = _global_models(cfg, validate_config(cfg).mapping, db, images, tmp_path / str(run), True, [])
+        key = max(found, key=lambda k: found[k].num_reg_images())
+        assert found[key].num_reg_images() == len(truth)
+        models.append(tmp_path / str(run) / str(key))
+    assert calls == [1, 1, 1]
+    for model in models[1:]:
+        assert_same_model(model, models[0], atol=0, rtol=0)
+    cfg = sfm_config(num_threads=2, **{"mapping.num_threads": -1})
+    _global_models(cfg, validate_config(cfg).mapping, db, images, tmp_path / "all", True, [])
+    assert calls[-1] == 2
+
+
 def test_an_image_left_out_on_few_inliers_is_registered_by_continuing_the_model(tmp_path):
     """`mapping.complete_min_num_inliers` (pipeline._complete_registration): the last view of an arc
     shares only 20 points with the others, below COLMAP's 30 2D-3D inliers, so the incremental

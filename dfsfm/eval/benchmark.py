@@ -53,7 +53,7 @@ EVAL_ONLY_KEYS = ("dataset", "methods", "benchmark", "output", "images", "demo",
                   "task", "tracks", "perf", "match_cache", "report", "engine")  # engine: where, not what
 # Dotted sfm options that change how a run computes, not what it computes (left out of the key too).
 NEUTRAL_KEYS = ("refine.feature_store",)
-KEY_VERSION = 3  # bump when the way a run is made changes without a config change
+KEY_VERSION = 4  # bump when the way a run is made changes without a config change (4: the global mapper on mapping.num_threads)
 
 
 class EvalError(RuntimeError):

@@ -809,11 +809,13 @@ def _without_degenerate(models: dict, rejected: list[str]) -> dict:
 def _global_models(cfg: DictConfig, mapping: MappingSettings, db_path: Path, images: ImageSet, out_dir: Path,
                    refine_distortion: bool, rejected: list[str], what: str = "") -> dict:
     """The global mapper's models of the database's verified pairs, degenerate ones left out
-    (described in `rejected`); {} where pycolmap fails on the data (logged)."""
+    (described in `rejected`); {} where pycolmap fails on the data (logged). On
+    `mapping.num_threads` like the incremental mapper: on two threads its models differ in the last
+    digits from call to call (1e-8 of a camera's position), which a weak model carries far."""
     from . import colmap
 
     try:
-        found = colmap.map_global(db_path, images.image_dir, out_dir, cfg.num_threads, cfg.seed,
+        found = colmap.map_global(db_path, images.image_dir, out_dir, mapping.threads(cfg.num_threads), cfg.seed,
                                   mapping.min_num_matches, refine_distortion=refine_distortion)
     except RuntimeError as e:
         log.warning("global mapping%s failed: %s", what, error_line(e))
