@@ -103,7 +103,7 @@ class MappingSettings:
     min_attempts_max_images: int = 100  # ... on collections of at most this many images
     retry_scales: tuple[float, ...] | None = None  # XFeat*'s pyramid scales for a second coarse stage (None: off)
     complete_min_num_inliers: int | None = None  # incremental: images left out registered on this many (None: off)
-    num_threads: int = 1  # the mappers' threads, incremental and global (-1: the run's num_threads); 1 builds the same model every run
+    num_threads: int = 1  # the mappers' threads, incremental and global (-1: the run's num_threads); 1: reruns agree
 
     @classmethod
     def from_config(cls, mapping) -> "MappingSettings":
