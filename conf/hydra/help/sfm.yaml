@@ -40,7 +40,7 @@ template: |-
   Run
     seed=0                   random seed of the run
     num_threads=-1           COLMAP threads (-1: all cores)
-    mapping.num_threads=1    the incremental mapper's threads (1: a rerun builds the same model)
+    mapping.num_threads=1    the mappers' threads (1: a rerun builds the same model)
     engine=local|ray         ray: matching and refinement on Ray workers (docs/cluster.md)
 
   Examples
